@@ -1,0 +1,85 @@
+"""What every accelerator provides, and the triangle test they all share.
+
+An accelerator is a pytree of fixed-size arrays built on the host. The queries in
+:mod:`jaxcast.query` drive its traversal through three methods, each over a batch of
+lanes (one ray per lane):
+
+* ``traversal_init(lanes) -> state``: per-lane traversal state (a pytree of arrays).
+* ``traversal_step(state, lanes, acc, acc_state, kernel) -> (state, acc_state)``: one
+  loop iteration. Candidate triangles go through :func:`test_triangles`, which runs the
+  kernel and hands the hits to the query's accumulator ``acc``.
+* ``traversal_active(state) -> (P,) bool``: lanes with work left.
+
+The accumulator decides what a query keeps (closest hit, any hit, k nearest) and tells
+traversal how far a ray still needs to look (``acc.limit``); traversal never needs to
+know which query it serves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+
+from .. import kernels
+from ..geometry import TriangleTable
+
+__all__ = ["Accumulator", "BuildInfo", "test_triangles", "gather_rows"]
+
+
+class Accumulator(Protocol):
+    """What a query keeps per lane while traversal offers it hits."""
+
+    def init(self, lanes: kernels.RayLanes) -> Any: ...
+
+    def limit(self, state: Any, lanes: kernels.RayLanes) -> jax.Array:
+        """``(P,)`` farthest ``t`` still of interest (prunes boxes and triangles)."""
+
+    def update(self, state: Any, hit: jax.Array, t: jax.Array, row: jax.Array) -> Any:
+        """Offer hits at distance ``t`` on triangle-table rows ``row`` where ``hit``."""
+
+    def done(self, state: Any) -> jax.Array:
+        """``(P,)`` lanes whose answer is final (any-hit found something)."""
+
+
+def gather_rows(table: jax.Array, index: jax.Array) -> jax.Array:
+    """``table[index]`` for indices known to be in range (no clamping or wrapping)."""
+    return table.at[index.astype(jnp.uint32)].get(mode="promise_in_bounds")
+
+
+def test_triangles(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Array,
+                   valid: jax.Array, acc: Accumulator, acc_state: Any, kernel: str) -> Any:
+    """Test each lane's ray against triangle-table row ``row`` where ``valid``.
+
+    ``row`` must be in range everywhere (clamp invalid lanes to any real row).
+    """
+    coords = gather_rows(table.coords, row)
+    tri = tuple(coords[..., k] for k in range(9))
+    hit, t = kernels.intersect(kernel, lanes, tri, acc.limit(acc_state, lanes))
+    return acc.update(acc_state, valid & hit, t, row)
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildInfo:
+    """How a build went. Kept as pytree metadata that never affects jit caching
+    (all instances compare equal), so rebuilding a mesh reuses compiled programs."""
+
+    seconds: float
+    details: tuple = ()
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, BuildInfo)
+
+    def __hash__(self) -> int:
+        return 0
+
+    def as_dict(self) -> dict:
+        return {"build_seconds": self.seconds, **dict(self.details)}
+
+
+def array_bytes(tree: Any) -> int:
+    """Bytes held by the arrays of a pytree."""
+    return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree)
+                   if hasattr(x, "dtype")))

@@ -1,0 +1,83 @@
+"""Brute force: every ray against every triangle. The reference the other accelerators
+are tested against, and what MuJoCo MJX does for meshes."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import kernels
+from .._pytree import pytree_dataclass, replace, static_field
+from ..geometry import Mesh, TriangleTable, float_dtype
+from .base import BuildInfo, array_bytes, test_triangles
+
+__all__ = ["BruteForce"]
+
+
+@pytree_dataclass
+class BruteForce:
+    """All triangles in input order; traversal tests ``per_step`` of them per iteration.
+
+    Attributes:
+      triangles: the mesh's triangles, rows in face order.
+      faces: ``(F, 3)`` int32, for :meth:`refit`.
+    """
+
+    triangles: TriangleTable
+    faces: jax.Array
+    num_vertices: int = static_field()
+    per_step: int = static_field()
+    info: BuildInfo = static_field()
+
+    @classmethod
+    def build(cls, mesh: Mesh, per_step: int = 8) -> "BruteForce":
+        if not isinstance(mesh, Mesh):
+            raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
+        if not isinstance(per_step, (int, np.integer)) or per_step < 1:
+            raise ValueError(f"per_step must be a positive integer, got {per_step!r}")
+        t0 = time.perf_counter()
+        faces = jnp.asarray(mesh.faces)
+        coords = jnp.asarray(mesh.vertices, float_dtype(mesh.vertices))[faces].reshape(-1, 9)
+        table = TriangleTable(coords=coords, prim=jnp.arange(mesh.num_faces, dtype=jnp.int32))
+        obj = object.__new__(cls)
+        for k, v in dict(triangles=table, faces=faces, num_vertices=mesh.num_vertices,
+                         per_step=int(per_step),
+                         info=BuildInfo(time.perf_counter() - t0)).items():
+            object.__setattr__(obj, k, v)
+        return obj
+
+    def refit(self, vertices: Any) -> "BruteForce":
+        """The same triangles over moved vertices ``(V, 3)``; jittable, differentiable."""
+        if tuple(vertices.shape) != (self.num_vertices, 3):
+            raise ValueError(f"vertices must have shape ({self.num_vertices}, 3), got {tuple(vertices.shape)}")
+        dtype = float_dtype(vertices, self.triangles.coords)
+        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
+        return replace(self, triangles=replace(self.triangles, coords=coords))
+
+    @property
+    def nbytes(self) -> int:
+        return array_bytes(self.triangles)
+
+    @property
+    def stats(self) -> dict:
+        return {**self.info.as_dict(), "nbytes": self.nbytes}
+
+    def traversal_init(self, lanes: kernels.RayLanes) -> dict:
+        return dict(row=jnp.zeros(lanes.ox.shape, jnp.int32))
+
+    def traversal_active(self, st: dict) -> jax.Array:
+        return st["row"] < self.triangles.size
+
+    def traversal_step(self, st, lanes, acc, acc_state, kernel):
+        row = st["row"]
+        n = self.triangles.size
+        for k in range(self.per_step):
+            r = row + k
+            acc_state = test_triangles(self.triangles, lanes, jnp.minimum(r, n - 1), r < n,
+                                       acc, acc_state, kernel)
+        row = jnp.where(acc.done(acc_state), n, row + self.per_step)
+        return dict(row=row), acc_state

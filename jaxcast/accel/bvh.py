@@ -1,0 +1,425 @@
+"""Bounding volume hierarchy: binned SAH build on the host, stack traversal in JAX.
+
+Layout (one binary node per row, children's boxes stored in the parent, as in Aila and
+Laine 2009, so testing both children is one 48-byte gather):
+
+=====================  ==================  ==========================================
+array                  shape, dtype        meaning
+=====================  ==================  ==========================================
+``node_bounds``        (I, 12) float       child 0 ``lo xyz hi xyz``, child 1 likewise
+``node_children``      (I, 2) int32        child code: ``>= 0`` internal node index;
+                                           ``< 0`` leaf: ``-1 - (start*16 + count-1)``
+``triangles.coords``   (F, 9) float        triangles in leaf order (leaves contiguous)
+``triangles.prim``     (F,) int32          input face index of each row
+``faces``              (F, 3) int32        vertex indices in leaf order (for refit)
+``leaf_rows``          (I, 2, L) int32     triangle rows of leaf children, -1 padded
+``levels``             tuple of (k,) int32 internal nodes per depth, deepest first
+=====================  ==================  ==========================================
+
+``I`` internal nodes are numbered depth-first (root 0, first child next). Boxes are one
+ulp larger than their triangles (see :func:`jaxcast.kernels.widen_boxes`). The deepest
+internal node sits at depth ``stack_size - 1``, which bounds the traversal stack.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import kernels
+from .._pytree import pytree_dataclass, replace, static_field
+from ..geometry import Mesh, TriangleTable, float_dtype
+from .base import BuildInfo, array_bytes, gather_rows, test_triangles
+
+__all__ = ["BVH"]
+
+MAX_LEAF_SIZE = 16
+_EMPTY = np.int32(np.iinfo(np.int32).max)  # "no node": the lane has nothing left to visit
+
+
+def _leaf_code(start: np.ndarray, count: np.ndarray) -> np.ndarray:
+    return (-1 - (start.astype(np.int64) * MAX_LEAF_SIZE + (count - 1))).astype(np.int32)
+
+
+def _sah_split(bmin, bmax, cent, counts_node, starts_node, bins):
+    """Best binned-SAH split of every node at once.
+
+    Args: per-element box ``bmin, bmax`` and centroid ``cent`` ``(E, 3)`` for the E
+    elements of the k nodes, node-contiguous; node ``counts_node``/``starts_node`` (k,).
+
+    Returns ``(cost, axis, bin_edge, elem_bin)``: per node the SAH cost of the best
+    split (inf if none), its axis and the last bin going left; per element its bin on
+    each axis ``(E, 3)``.
+    """
+    k = counts_node.shape[0]
+    seg = np.repeat(np.arange(k), counts_node)
+    cmin = np.minimum.reduceat(cent, starts_node, axis=0)
+    cmax = np.maximum.reduceat(cent, starts_node, axis=0)
+    extent = cmax - cmin
+    scale = np.where(extent > 0, bins / np.where(extent > 0, extent, 1), 0.0)
+    elem_bin = ((cent - cmin[seg]) * scale[seg]).astype(np.int64)
+    np.clip(elem_bin, 0, bins - 1, out=elem_bin)
+
+    # Per (node, axis, bin): count and box of the triangles in it.
+    key = (seg[:, None] * 3 + np.arange(3)) * bins + elem_bin  # (E, 3)
+    nkeys = k * 3 * bins
+    flat = key.ravel()
+    cnt = np.bincount(flat, minlength=nkeys).reshape(k, 3, bins)
+    lo = np.full((nkeys, 3), np.inf)
+    hi = np.full((nkeys, 3), -np.inf)
+    np.minimum.at(lo, flat, np.repeat(bmin, 3, axis=0))
+    np.maximum.at(hi, flat, np.repeat(bmax, 3, axis=0))
+    lo = lo.reshape(k, 3, bins, 3)
+    hi = hi.reshape(k, 3, bins, 3)
+
+    def area(l, h):
+        d = np.maximum(h - l, 0.0)
+        return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
+
+    left_n = np.cumsum(cnt, axis=2)[..., :-1]
+    left_a = area(np.minimum.accumulate(lo, axis=2), np.maximum.accumulate(hi, axis=2))[..., :-1]
+    right_n = np.cumsum(cnt[..., ::-1], axis=2)[..., ::-1][..., 1:]
+    right_a = area(
+        np.minimum.accumulate(lo[:, :, ::-1], axis=2)[:, :, ::-1],
+        np.maximum.accumulate(hi[:, :, ::-1], axis=2)[:, :, ::-1],
+    )[..., 1:]
+    cost = left_n * left_a + right_n * right_a  # (k, 3, bins-1)
+    cost = np.where((left_n > 0) & (right_n > 0), cost, np.inf)
+    flat_best = cost.reshape(k, -1).argmin(axis=1)
+    best_cost = cost.reshape(k, -1)[np.arange(k), flat_best]
+    return best_cost, flat_best // (bins - 1), flat_best % (bins - 1), elem_bin
+
+
+def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int):
+    """Binned SAH build, one tree level at a time, vectorized over all nodes of a level.
+
+    Returns ``(order, nodes)``: the triangle order (leaves contiguous, depth-first), and
+    per node (breadth-first ids): ``start, count, left, right, depth`` (``left = -1``
+    for leaves).
+    """
+    n = lo.shape[0]
+    cent = 0.5 * (lo + hi)
+    order = np.arange(n)
+    starts, counts, depths, lefts, rights = [0], [n], [0], [-1], [-1]
+    frontier = np.array([0])
+    # Traversal step vs triangle test cost, relative (pbrt uses 1/8 to 1/2).
+    trav_cost = 0.5
+    while frontier.size:
+        f_start = np.array([starts[i] for i in frontier])
+        f_count = np.array([counts[i] for i in frontier])
+        # Elements of the frontier nodes, node-contiguous.
+        offs = np.concatenate([[0], np.cumsum(f_count)[:-1]])
+        pos = np.arange(f_count.sum()) - np.repeat(offs - f_start, f_count)
+        tri = order[pos]
+        e_lo, e_hi, e_c = lo[tri], hi[tri], cent[tri]
+        node_lo = np.minimum.reduceat(e_lo, offs, axis=0)
+        node_hi = np.maximum.reduceat(e_hi, offs, axis=0)
+        d = np.maximum(node_hi - node_lo, 0)
+        node_area = d[:, 0] * d[:, 1] + d[:, 1] * d[:, 2] + d[:, 2] * d[:, 0]
+        cost, axis, edge, ebin = _sah_split(e_lo, e_hi, e_c, f_count, offs, bins)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            split_cost = trav_cost + np.where(node_area > 0, cost / node_area, f_count)
+        leaf = (f_count <= leaf_size) & ((f_count <= split_cost) | ~np.isfinite(cost))
+        leaf |= f_count <= 1
+        # Nodes too big for a leaf with no usable split (coincident centroids): halve them.
+        median = ~leaf & ~np.isfinite(cost)
+        seg = np.repeat(np.arange(frontier.size), f_count)
+        rank = np.arange(pos.size) - offs[seg]
+        go_left = np.where(
+            median[seg], rank < f_count[seg] // 2,
+            ebin[np.arange(pos.size), axis[seg]] <= edge[seg],
+        )
+        split = ~leaf
+        keep = split[seg]
+        # Stable partition of each splitting node's range: left part, then right part.
+        sub = np.flatnonzero(keep)
+        perm = np.lexsort((~go_left[sub], seg[sub]))
+        order[pos[sub]] = tri[sub][perm]
+        n_left = np.bincount(seg[sub], weights=go_left[sub], minlength=frontier.size).astype(np.int64)
+        new_frontier = []
+        for j in np.flatnonzero(split):
+            node = frontier[j]
+            s, c, nl = starts[node], counts[node], int(n_left[j])
+            for cs, cc in ((s, nl), (s + nl, c - nl)):
+                starts.append(cs)
+                counts.append(cc)
+                depths.append(depths[node] + 1)
+                lefts.append(-1)
+                rights.append(-1)
+                new_frontier.append(len(starts) - 1)
+            lefts[node], rights[node] = len(starts) - 2, len(starts) - 1
+        frontier = np.array(new_frontier, dtype=np.int64)
+    nodes = {k: np.asarray(v, dtype=np.int64) for k, v in dict(
+        start=starts, count=counts, left=lefts, right=rights, depth=depths).items()}
+    return order, nodes
+
+
+def _flatten(nodes: dict, leaf_size: int):
+    """Depth-first numbering of internal nodes and their child codes.
+
+    Returns ``(children (I, 2) int32, leaf_rows (I, 2, L) int32, depth (I,) int64)``.
+    """
+    left, right = nodes["left"], nodes["right"]
+    internal = left >= 0
+    if not internal[0]:
+        # The whole mesh fits in one leaf: give it an internal root whose second child
+        # is an empty box that no ray can hit.
+        children = np.array([[_leaf_code(nodes["start"][:1], nodes["count"][:1])[0],
+                              _leaf_code(np.zeros(1), np.ones(1))[0]]], dtype=np.int32)
+        rows = np.full((1, 2, leaf_size), -1, dtype=np.int32)
+        rows[0, 0, : nodes["count"][0]] = np.arange(nodes["count"][0])
+        return children, rows, np.zeros(1, dtype=np.int64)
+    # Subtree sizes in internal nodes, children before parents (breadth-first ids grow
+    # with depth, so a reverse sweep sees children first).
+    size = internal.astype(np.int64)
+    parent_of = np.empty_like(left)
+    parent_of[left[internal]] = np.flatnonzero(internal)
+    parent_of[right[internal]] = np.flatnonzero(internal)
+    for d in range(int(nodes["depth"].max()), 0, -1):
+        at = np.flatnonzero(nodes["depth"] == d)
+        np.add.at(size, parent_of[at], size[at])
+    dfs = np.full(left.shape, -1, dtype=np.int64)
+    dfs[0] = 0
+    for d in range(int(nodes["depth"].max())):
+        at = np.flatnonzero((nodes["depth"] == d) & internal)
+        lft, rgt = left[at], right[at]
+        dfs[lft] = np.where(internal[lft], dfs[at] + 1, -1)
+        dfs[rgt] = np.where(internal[rgt], dfs[at] + 1 + size[lft], -1)
+    ids = np.flatnonzero(internal)
+    n_int = ids.size
+    children = np.empty((n_int, 2), dtype=np.int32)
+    rows = np.full((n_int, 2, leaf_size), -1, dtype=np.int32)
+    depth = np.empty(n_int, dtype=np.int64)
+    slot = np.arange(leaf_size)
+    for c, kid in enumerate((left[ids], right[ids])):
+        is_int = internal[kid]
+        code = np.where(is_int, dfs[kid], _leaf_code(nodes["start"][kid], np.maximum(nodes["count"][kid], 1)))
+        children[dfs[ids], c] = code
+        leaf_row = nodes["start"][kid][:, None] + slot
+        ok = ~is_int[:, None] & (slot < nodes["count"][kid][:, None])
+        rows[dfs[ids], c] = np.where(ok, leaf_row, -1)
+    depth[dfs[ids]] = nodes["depth"][ids]
+    return children, rows, depth
+
+
+def _refit_bounds(coords, children, leaf_rows, levels, xp=jnp):
+    """``(I, 12)`` child boxes from triangle coordinates, bottom-up.
+
+    One implementation for the build (``xp=numpy``: no per-shape compiles on the host)
+    and for :meth:`BVH.refit` (``xp=jax.numpy``: jittable and differentiable).
+    """
+    pts = coords.reshape(-1, 3, 3)
+    tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)  # (F, 3)
+    valid = leaf_rows >= 0
+    safe = xp.where(valid, leaf_rows, 0)
+    leaf_lo = xp.where(valid[..., None], tri_lo[safe], xp.inf).min(axis=2)  # (I, 2, 3)
+    leaf_hi = xp.where(valid[..., None], tri_hi[safe], -xp.inf).max(axis=2)
+    lo, hi = leaf_lo, leaf_hi
+    for ids in levels:  # deepest first: children are final before their parents
+        kids = children[ids]  # (k, 2)
+        is_int = (kids >= 0)[..., None]
+        k_safe = xp.where(kids >= 0, kids, 0)
+        sub_lo = xp.where(is_int, lo[k_safe].min(axis=2), leaf_lo[ids])  # (k, 2, 3)
+        sub_hi = xp.where(is_int, hi[k_safe].max(axis=2), leaf_hi[ids])
+        if xp is np:
+            lo, hi = lo.copy(), hi.copy()
+            lo[ids], hi[ids] = sub_lo, sub_hi
+        else:
+            lo, hi = lo.at[ids].set(sub_lo), hi.at[ids].set(sub_hi)
+    lo, hi = kernels.widen_boxes(lo, hi, xp)
+    return xp.concatenate([lo, hi], axis=-1).reshape(-1, 12)
+
+
+@pytree_dataclass
+class BVH:
+    """A binary SAH bounding volume hierarchy over a triangle mesh.
+
+    Build with :meth:`BVH.build`; query with :func:`jaxcast.closest_hit`,
+    :func:`jaxcast.any_hit`. The layout is described in this module's docstring.
+    """
+
+    triangles: TriangleTable
+    node_bounds: jax.Array
+    node_children: jax.Array
+    faces: jax.Array
+    leaf_rows: jax.Array
+    levels: tuple
+    num_vertices: int = static_field()
+    stack_size: int = static_field()
+    leaf_size: int = static_field()
+    info: BuildInfo = static_field()
+
+    @classmethod
+    def build(cls, mesh: Mesh, leaf_size: int = 4, bins: int = 16) -> "BVH":
+        """Build on the host (NumPy), binned SAH over ``bins`` centroid bins per axis.
+
+        Args:
+          mesh: a :class:`jaxcast.Mesh` (concrete vertices).
+          leaf_size: most triangles per leaf, 1 to 16.
+          bins: SAH bins per axis, 2 to 256.
+        """
+        if not isinstance(mesh, Mesh):
+            raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
+        if isinstance(mesh.vertices, jax.core.Tracer):
+            raise ValueError("mesh.vertices must be concrete to build; inside jit, use refit")
+        if not isinstance(leaf_size, (int, np.integer)) or not 1 <= leaf_size <= MAX_LEAF_SIZE:
+            raise ValueError(f"leaf_size must be an integer in [1, {MAX_LEAF_SIZE}], got {leaf_size!r}")
+        if not isinstance(bins, (int, np.integer)) or not 2 <= bins <= 256:
+            raise ValueError(f"bins must be an integer in [2, 256], got {bins!r}")
+        if mesh.num_faces >= 2**31 // MAX_LEAF_SIZE:
+            raise ValueError(f"mesh has {mesh.num_faces} faces; at most {2**31 // MAX_LEAF_SIZE - 1} are supported")
+        t0 = time.perf_counter()
+        verts = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces)
+        pts = verts[faces]  # (F, 3, 3)
+        order, nodes = _build_topology(pts.min(axis=1), pts.max(axis=1), int(leaf_size), int(bins))
+        children, leaf_rows, depth = _flatten(nodes, int(leaf_size))
+        levels = tuple(np.flatnonzero(depth == d).astype(np.int32)
+                       for d in range(int(depth.max()), -1, -1))
+        faces_sorted = faces[order].astype(np.int32)
+        bvh = cls._assemble(
+            np.asarray(mesh.vertices), faces_sorted, order.astype(np.int32), children, leaf_rows,
+            levels, mesh.num_vertices, int(depth.max()) + 1, int(leaf_size), None,
+        )
+        jax.block_until_ready(bvh.node_bounds)
+        seconds = time.perf_counter() - t0
+        leaf_counts = (np.asarray(leaf_rows) >= 0).sum(axis=2)[np.asarray(children) < 0]
+        info = BuildInfo(seconds, (
+            ("triangles", mesh.num_faces),
+            ("internal_nodes", int(children.shape[0])),
+            ("leaves", int(leaf_counts.size)),
+            ("mean_leaf_size", float(leaf_counts.mean()) if leaf_counts.size else 0.0),
+            ("depth", int(depth.max()) + 1),
+        ))
+        return replace(bvh, info=info)
+
+    @classmethod
+    def _assemble(cls, vertices, faces_sorted, prim, children, leaf_rows, levels, num_vertices,
+                  stack_size, leaf_size, info):
+        dtype = float_dtype(vertices)
+        coords = np.asarray(vertices, dtype)[faces_sorted].reshape(-1, 9)
+        bounds = jnp.asarray(_refit_bounds(coords, children, leaf_rows, levels, xp=np))
+        coords = jnp.asarray(coords)
+        children = jnp.asarray(children)
+        leaf_rows = jnp.asarray(leaf_rows)
+        levels = tuple(jnp.asarray(ids) for ids in levels)
+        obj = object.__new__(cls)
+        for k, v in dict(
+            triangles=TriangleTable(coords=coords, prim=jnp.asarray(prim)),
+            node_bounds=bounds, node_children=children, faces=jnp.asarray(faces_sorted),
+            leaf_rows=leaf_rows, levels=levels, num_vertices=num_vertices,
+            stack_size=stack_size, leaf_size=leaf_size, info=info,
+        ).items():
+            object.__setattr__(obj, k, v)
+        return obj
+
+    def refit(self, vertices: Any) -> "BVH":
+        """The same tree over moved vertices: ``(V, 3)``, same count as the built mesh.
+
+        Jittable and differentiable (hit attributes then carry gradients to
+        ``vertices``). The topology stays, so a tree refit to very different positions
+        is correct but slower to traverse than a rebuild.
+        """
+        if not hasattr(vertices, "shape"):
+            vertices = np.asarray(vertices)
+        if tuple(vertices.shape) != (self.num_vertices, 3):
+            raise ValueError(
+                f"vertices must have shape ({self.num_vertices}, 3) like the built mesh, "
+                f"got {tuple(vertices.shape)}"
+            )
+        if not isinstance(vertices, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(vertices))):
+            raise ValueError("vertices must be finite")
+        dtype = float_dtype(vertices, self.triangles.coords)
+        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
+        bounds = _refit_bounds(coords, self.node_children, self.leaf_rows, self.levels)
+        return replace(self, triangles=replace(self.triangles, coords=coords), node_bounds=bounds)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays traversal reads (node boxes, children, triangles)."""
+        return array_bytes((self.node_bounds, self.node_children, self.triangles))
+
+    @property
+    def stats(self) -> dict:
+        """Build time (s), memory (bytes) and tree shape."""
+        return {**self.info.as_dict(), "nbytes": self.nbytes,
+                "nbytes_with_refit_data": array_bytes(self)}
+
+    def __repr__(self) -> str:
+        return (f"BVH(triangles={self.triangles.size}, internal_nodes={self.node_children.shape[0]}, "
+                f"leaf_size={self.leaf_size}, depth={self.stack_size})")
+
+    # --- traversal -----------------------------------------------------------------
+    def traversal_init(self, lanes: kernels.RayLanes) -> dict:
+        p = lanes.ox.shape
+        zero = jnp.zeros(p, jnp.int32)
+        return dict(
+            node=zero,  # the root
+            stack=jnp.zeros(p + (self.stack_size,), jnp.int32),
+            sp=zero,
+            row=zero,  # next triangle row of the leaf being tested
+            row_end=zero,
+        )
+
+    def traversal_active(self, st: dict) -> jax.Array:
+        return (st["node"] != _EMPTY) | (st["row"] < st["row_end"])
+
+    def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
+        """One iteration: test one triangle of the current leaf (if any) and, at the same
+        time, advance through the tree (expand an internal node, or queue a leaf).
+
+        Interleaving keeps lanes busy: a lane walks internal nodes while it works
+        through the previous leaf's triangles. Pruning uses the nearest hit so far,
+        which is only ever farther than the final one, so it stays correct.
+        """
+        node, stack, sp, row, row_end = st["node"], st["stack"], st["sp"], st["row"], st["row_end"]
+        pending = row < row_end
+        acc_state = test_triangles(self.triangles, lanes, jnp.minimum(row, self.triangles.size - 1),
+                                   pending, acc, acc_state, kernel)
+        row = row + pending.astype(jnp.int32)
+        queue_free = row >= row_end
+        done = acc.done(acc_state)
+
+        is_internal = node >= 0
+        is_internal = is_internal & (node != _EMPTY)
+        is_leaf = node < 0
+        safe = jnp.where(is_internal, node, 0)
+        b = gather_rows(self.node_bounds, safe)
+        kids = gather_rows(self.node_children, safe)
+        limit = acc.limit(acc_state, lanes)
+        hit0, near0 = kernels.ray_box(lanes, *(b[..., k] for k in range(6)), limit)
+        hit1, near1 = kernels.ray_box(lanes, *(b[..., k] for k in range(6, 12)), limit)
+        first_is_1 = hit1 & (~hit0 | (near1 < near0))
+        first = jnp.where(first_is_1, kids[..., 1], kids[..., 0])
+        second = jnp.where(first_is_1, kids[..., 0], kids[..., 1])
+        any_child = hit0 | hit1
+        push = is_internal & hit0 & hit1
+
+        load = is_leaf & queue_free
+        code = -1 - node
+        row = jnp.where(load, code // MAX_LEAF_SIZE, row)
+        row_end = jnp.where(load, code // MAX_LEAF_SIZE + code % MAX_LEAF_SIZE + 1, row_end)
+
+        pop = (is_internal & ~any_child) | load
+        top = jnp.take_along_axis(stack, jnp.maximum(sp - 1, 0)[..., None], axis=-1)[..., 0]
+        popped = jnp.where(sp > 0, top, _EMPTY)
+        node = jnp.where(is_internal & any_child, first, jnp.where(pop, popped, node))
+        sp = sp - (pop & (sp > 0)).astype(jnp.int32)
+        # Push the far child; lanes that do not push write out of range (dropped).
+        stack = _put_along_last(stack, jnp.where(push, sp, self.stack_size), second)
+        sp = sp + push.astype(jnp.int32)
+
+        # A lane whose answer is final (any-hit) stops here.
+        node = jnp.where(done, _EMPTY, node)
+        row_end = jnp.where(done, row, row_end)
+        return dict(node=node, stack=stack, sp=sp, row=row, row_end=row_end), acc_state
+
+
+def _put_along_last(a: jax.Array, index: jax.Array, value: jax.Array) -> jax.Array:
+    """``a[p, index[p]] = value[p]`` for ``a`` of shape ``(P, S)``; indices >= S drop."""
+    lanes = jnp.arange(a.shape[0])
+    return a.at[lanes, index].set(value, mode="drop")

@@ -1,0 +1,185 @@
+"""Triangle meshes: loading, validation and the triangle table the accelerators share.
+
+A :class:`Mesh` is what users hand to ``build``: vertices ``(V, 3)`` and faces ``(F, 3)``.
+Accelerators reorder triangles for locality and keep a :class:`TriangleTable`, one row
+of nine coordinates per triangle in their own order plus the original face index, so
+that the kernels and the queries never depend on which accelerator produced it.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import pytree_dataclass
+
+__all__ = ["Mesh", "load", "TriangleTable", "float_dtype", "default_scene_path"]
+
+
+def float_dtype(*arrays: Any) -> np.dtype:
+    """The floating dtype jaxcast computes in for these inputs.
+
+    float32 unless ``jax_enable_x64`` is on and some input is float64.
+    """
+    if jax.config.jax_enable_x64 and any(
+        getattr(a, "dtype", None) == np.float64 for a in arrays
+    ):
+        return np.dtype(np.float64)
+    return np.dtype(np.float32)
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+@pytree_dataclass
+class Mesh:
+    """A triangle mesh.
+
+    Attributes:
+      vertices: ``(V, 3)`` float positions.
+      faces: ``(F, 3)`` int32 vertex indices; face ``f`` is ``(v0, v1, v2)``. A hit's
+        barycentrics ``u, v`` weight ``v1`` and ``v2``.
+
+    ``Mesh(vertices, faces)`` validates concrete input and raises ``ValueError`` naming
+    the offending argument: wrong shapes, no faces, non-finite vertices, face indices out
+    of range. Vertices may be traced (inside ``jit``, only shapes are checked then);
+    faces must be concrete, since builds read the topology on the host.
+    """
+
+    vertices: jax.Array
+    faces: jax.Array
+
+    def __init__(self, vertices: Any, faces: Any):
+        faces = _validate_faces(faces)
+        vertices = _validate_vertices(vertices, faces)
+        object.__setattr__(self, "vertices", vertices)
+        object.__setattr__(self, "faces", faces)
+
+    @classmethod
+    def from_trimesh(cls, tm: Any) -> "Mesh":
+        """Wrap a ``trimesh.Trimesh`` (vertices and faces are copied)."""
+        if not hasattr(tm, "vertices") or not hasattr(tm, "faces"):
+            raise ValueError(
+                f"tm must be a trimesh.Trimesh, got {type(tm).__name__}; "
+                "for a trimesh.Scene use scene.to_mesh() (or scene.dump(concatenate=True))"
+            )
+        return cls(np.asarray(tm.vertices), np.asarray(tm.faces))
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    def bounds(self) -> np.ndarray:
+        """``(2, 3)`` axis-aligned bounds of the referenced vertices (host, NumPy)."""
+        v = np.asarray(self.vertices)[np.unique(np.asarray(self.faces))]
+        return np.stack([v.min(0), v.max(0)])
+
+    def triangle_coordinates(self, order: np.ndarray | None = None) -> jax.Array:
+        """``(F, 9)`` rows ``v0x v0y v0z v1x ... v2z`` (differentiable in ``vertices``)."""
+        faces = np.asarray(self.faces) if order is None else np.asarray(self.faces)[order]
+        return jnp.asarray(self.vertices)[faces].reshape(-1, 9)
+
+    def __repr__(self) -> str:
+        return f"Mesh(vertices={self.num_vertices}, faces={self.num_faces}, dtype={self.vertices.dtype})"
+
+
+def _validate_faces(faces: Any) -> np.ndarray:
+    if isinstance(faces, jax.core.Tracer):
+        raise ValueError("faces must be concrete (NumPy), not traced: topology is static")
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
+    if faces.shape[0] == 0:
+        raise ValueError("faces is empty: a mesh needs at least one triangle")
+    if not np.issubdtype(faces.dtype, np.integer):
+        if np.issubdtype(faces.dtype, np.floating) and np.all(faces == np.round(faces)):
+            faces = faces.astype(np.int64)
+        else:
+            raise ValueError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
+    return faces.astype(np.int32)
+
+
+def _validate_vertices(vertices: Any, faces: np.ndarray) -> jax.Array:
+    if not hasattr(vertices, "shape"):
+        vertices = np.asarray(vertices)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {tuple(vertices.shape)}")
+    if vertices.shape[0] == 0:
+        raise ValueError("vertices is empty: a mesh needs at least three vertices")
+    lo, hi = int(faces.min()), int(faces.max())
+    if lo < 0 or hi >= vertices.shape[0]:
+        raise ValueError(
+            f"faces index vertices out of range: indices span [{lo}, {hi}] "
+            f"but there are {vertices.shape[0]} vertices"
+        )
+    dtype = float_dtype(vertices)
+    if _is_concrete(vertices):
+        v = np.asarray(vertices)
+        if not np.issubdtype(v.dtype, np.number):
+            raise ValueError(f"vertices must be numeric, got dtype {v.dtype}")
+        if not np.all(np.isfinite(v)):
+            bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
+            raise ValueError(f"vertices must be finite: {bad} vertices hold NaN or inf")
+        return jnp.asarray(v, dtype=dtype)
+    return jnp.asarray(vertices).astype(dtype)
+
+
+def load(path: str | os.PathLike, **kwargs: Any) -> Mesh:
+    """Load a triangle mesh through trimesh (any format it reads; ``.gz`` is unpacked).
+
+    Scenes with several meshes are concatenated. Extra keyword arguments go to
+    ``trimesh.load``.
+    """
+    import trimesh
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ValueError(f"path does not exist: {path!r}")
+    if path.endswith(".gz"):
+        with gzip.open(path, "rb") as f:
+            data = io.BytesIO(f.read())
+        file_type = os.path.splitext(path[:-3])[1].lstrip(".")
+        loaded = trimesh.load(data, file_type=file_type, process=False, **kwargs)
+    else:
+        loaded = trimesh.load(path, process=False, **kwargs)
+    if isinstance(loaded, trimesh.Scene):
+        if not loaded.geometry:
+            raise ValueError(f"path holds no geometry: {path!r}")
+        loaded = loaded.to_mesh()
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise ValueError(f"path holds no triangles: {path!r}")
+    return Mesh.from_trimesh(loaded)
+
+
+def default_scene_path() -> str:
+    """Path of the built-in mesh (Keenan Crane's Spot, CC0), shipped in the package."""
+    return os.path.join(os.path.dirname(__file__), "data", "spot.obj.gz")
+
+
+@pytree_dataclass
+class TriangleTable:
+    """Triangles in an accelerator's order.
+
+    Attributes:
+      coords: ``(F, 9)`` rows ``v0x v0y v0z v1x v1y v1z v2x v2y v2z``. One row is one
+        contiguous 36- or 72-byte gather in the hot loop.
+      prim: ``(F,)`` int32 index of each row's face in the input mesh.
+    """
+
+    coords: jax.Array
+    prim: jax.Array
+
+    @property
+    def size(self) -> int:
+        return int(self.coords.shape[0])

@@ -1,0 +1,218 @@
+"""Ray/triangle and ray/box tests, written over per-lane scalar components.
+
+Every function here takes and returns arrays of one shape (a batch of "lanes", one ray
+per lane) and uses only elementwise operations, so it runs as the same batched code
+whether called on a batch or under ``vmap``. Triangles arrive as the nine columns of a
+gathered :class:`~jaxcast.geometry.TriangleTable` row; rays as a :class:`RayLanes`,
+precomputed once per ray.
+
+Kernels:
+
+* ``"watertight"`` (default): Woop, Benthin and Wald, "Watertight Ray/Triangle
+  Intersection", JCGT 2(1), 2013. The ray is sheared so that it runs along +z; each
+  triangle edge's 2D edge function then depends only on that edge's two vertices, and
+  evaluating it for the neighbouring triangle gives exactly the negated value, so a ray
+  through a shared edge or vertex can never slip between the triangles. Edge functions
+  that come out exactly zero count as inside (a ray through an edge may hit both
+  faces: a duplicate, never a leak). The paper's double-precision re-test of zero edge
+  functions is not done.
+* ``"moller"``: Möller and Trumbore, "Fast, Minimum Storage Ray/Triangle Intersection",
+  JGT 1997, without an epsilon on the determinant (only exactly parallel rays are
+  rejected). Cheaper, but rounding in ``u`` and ``v`` lets rays through edges miss both
+  neighbours.
+
+Both are two-sided: they report front and back faces alike.
+
+The box test is the slab test made conservative as in pbrt-v3/v4 (the far distance is
+multiplied by ``1 + 2 gamma_3``); boxes are additionally stored one ulp larger than the
+geometry (see :func:`widen_boxes`), which also makes a zero direction component safe: a
+ray lying exactly in a widened box face cannot touch the geometry inside.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import pytree_dataclass
+
+__all__ = ["KERNELS", "RayLanes", "prepare_lanes", "ray_box", "intersect", "gamma", "widen_boxes",
+           "check_kernel"]
+
+KERNELS = ("watertight", "moller")
+
+
+def check_kernel(kernel: str) -> str:
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    return kernel
+
+
+def gamma(n: int, dtype) -> float:
+    """pbrt's gamma_n = n u / (1 - n u), u the unit roundoff of ``dtype``."""
+    u = float(np.finfo(dtype).eps) / 2
+    return n * u / (1 - n * u)
+
+
+@pytree_dataclass
+class RayLanes:
+    """Per-ray constants the hot loop reads, one array entry per lane.
+
+    ``inv_*`` are ``1 / direction`` (``+-inf`` for ``+-0``). ``kx, ky, kz`` and
+    ``sx, sy, sz`` are the watertight kernel's axis permutation and shear: ``kz`` is the
+    axis of the largest ``|direction|``, ``kx, ky`` follow it cyclically (swapped when
+    ``direction[kz] < 0`` to keep the winding).
+    """
+
+    ox: jax.Array
+    oy: jax.Array
+    oz: jax.Array
+    dx: jax.Array
+    dy: jax.Array
+    dz: jax.Array
+    inv_x: jax.Array
+    inv_y: jax.Array
+    inv_z: jax.Array
+    tmin: jax.Array
+    tmax: jax.Array
+    kx: jax.Array
+    ky: jax.Array
+    kz: jax.Array
+    sx: jax.Array
+    sy: jax.Array
+    sz: jax.Array
+
+
+def _pick(k: jax.Array, x: jax.Array, y: jax.Array, z: jax.Array) -> jax.Array:
+    return jnp.where(k == 0, x, jnp.where(k == 1, y, z))
+
+
+def prepare_lanes(origins: jax.Array, directions: jax.Array, tmin: jax.Array,
+                  tmax: jax.Array) -> RayLanes:
+    """``origins, directions``: ``(..., 3)``; ``tmin, tmax``: ``(...)``."""
+    ox, oy, oz = origins[..., 0], origins[..., 1], origins[..., 2]
+    dx, dy, dz = directions[..., 0], directions[..., 1], directions[..., 2]
+    ax, ay, az = jnp.abs(dx), jnp.abs(dy), jnp.abs(dz)
+    kz = jnp.where((ax >= ay) & (ax >= az), 0, jnp.where(ay >= az, 1, 2)).astype(jnp.int32)
+    kx = (kz + 1) % 3
+    ky = (kx + 1) % 3
+    dkz = _pick(kz, dx, dy, dz)
+    flip = dkz < 0
+    kx, ky = jnp.where(flip, ky, kx), jnp.where(flip, kx, ky)
+    one = jnp.ones_like(dx)
+    with jax.numpy_dtype_promotion("standard"):
+        sx = _pick(kx, dx, dy, dz) / dkz
+        sy = _pick(ky, dx, dy, dz) / dkz
+        sz = one / dkz
+    return RayLanes(
+        ox=ox, oy=oy, oz=oz, dx=dx, dy=dy, dz=dz,
+        inv_x=one / dx, inv_y=one / dy, inv_z=one / dz,
+        tmin=tmin, tmax=tmax, kx=kx, ky=ky, kz=kz, sx=sx, sy=sy, sz=sz,
+    )
+
+
+def ray_box(r: RayLanes, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, t_limit: jax.Array):
+    """Conservative slab test of each lane's ray against one box per lane.
+
+    Returns ``(hit, t_near)``: ``hit`` where the ray's ``[tmin, t_limit]`` overlaps the
+    box. NaN anywhere yields a miss.
+    """
+    widen = 1 + 2 * gamma(3, r.ox.dtype)
+    t0x, t1x = (lo_x - r.ox) * r.inv_x, (hi_x - r.ox) * r.inv_x
+    t0y, t1y = (lo_y - r.oy) * r.inv_y, (hi_y - r.oy) * r.inv_y
+    t0z, t1z = (lo_z - r.oz) * r.inv_z, (hi_z - r.oz) * r.inv_z
+    t_near = jnp.maximum(
+        jnp.maximum(jnp.minimum(t0x, t1x), jnp.minimum(t0y, t1y)),
+        jnp.maximum(jnp.minimum(t0z, t1z), r.tmin),
+    )
+    t_far = jnp.minimum(
+        jnp.minimum(jnp.maximum(t0x, t1x), jnp.maximum(t0y, t1y)), jnp.maximum(t0z, t1z)
+    ) * widen
+    t_far = jnp.minimum(t_far, t_limit)
+    return t_near <= t_far, t_near
+
+
+def _edge(p, q, r, s):
+    """Twice the 2D edge function ``p*q - r*s``, exactly antisymmetric:
+    ``_edge(r, s, p, q) == -_edge(p, q, r, s)`` bit for bit, and invariant to swapping the
+    factors of each product, whether or not the compiler fuses multiply-adds."""
+    return (p * q - r * s) - (r * s - p * q)
+
+
+def _watertight(r: RayLanes, tri, t_limit):
+    v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = tri
+    # Vertices relative to the origin, then permuted so the ray runs along +z.
+    a = (v0x - r.ox, v0y - r.oy, v0z - r.oz)
+    b = (v1x - r.ox, v1y - r.oy, v1z - r.oz)
+    c = (v2x - r.ox, v2y - r.oy, v2z - r.oz)
+
+    def shear(p):
+        pz = _pick(r.kz, *p)
+        return _pick(r.kx, *p) - r.sx * pz, _pick(r.ky, *p) - r.sy * pz, pz
+
+    ax, ay, az = shear(a)
+    bx, by, bz = shear(b)
+    cx, cy, cz = shear(c)
+    # Each edge function reads one edge's two vertices only, and the neighbour across
+    # the edge must compute exactly its negation. XLA's CPU backend contracts
+    # ``p*q - r*s`` into a fused multiply-add, which breaks that antisymmetry; the
+    # difference of both orders is antisymmetric with or without contraction.
+    u = _edge(cx, by, cy, bx)
+    v = _edge(ax, cy, ay, cx)
+    w = _edge(bx, ay, by, ax)
+    inside = ~(((u < 0) | (v < 0) | (w < 0)) & ((u > 0) | (v > 0) | (w > 0)))
+    det = u + v + w
+    big_t = (u * az + v * bz + w * cz) * r.sz
+    t = big_t / det
+    hit = inside & (det != 0) & (t >= r.tmin) & (t <= t_limit)
+    return hit, t
+
+
+def _moller(r: RayLanes, tri, t_limit):
+    v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = tri
+    e1x, e1y, e1z = v1x - v0x, v1y - v0y, v1z - v0z
+    e2x, e2y, e2z = v2x - v0x, v2y - v0y, v2z - v0z
+    px = r.dy * e2z - r.dz * e2y
+    py = r.dz * e2x - r.dx * e2z
+    pz = r.dx * e2y - r.dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    inv = 1 / det
+    sx, sy, sz = r.ox - v0x, r.oy - v0y, r.oz - v0z
+    u = (sx * px + sy * py + sz * pz) * inv
+    qx = sy * e1z - sz * e1y
+    qy = sz * e1x - sx * e1z
+    qz = sx * e1y - sy * e1x
+    v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= r.tmin) & (t <= t_limit)
+    return hit, t
+
+
+_KERNEL_FNS: dict[str, Callable] = {"watertight": _watertight, "moller": _moller}
+
+
+def intersect(kernel: str, r: RayLanes, tri, t_limit: jax.Array):
+    """Test each lane's ray against one triangle per lane.
+
+    Args:
+      kernel: ``"watertight"`` or ``"moller"`` (static).
+      r: the lanes' rays.
+      tri: nine arrays ``v0x, v0y, v0z, v1x, ..., v2z`` of the lanes' shape.
+      t_limit: accept only ``t <= t_limit`` (and ``t >= r.tmin``).
+
+    Returns:
+      ``(hit, t)``; ``t`` is meaningless where ``hit`` is False.
+    """
+    return _KERNEL_FNS[kernel](r, tri, t_limit)
+
+
+def widen_boxes(lo, hi, xp=jnp):
+    """Move box faces one ulp outwards (``xp``: ``numpy`` or ``jax.numpy``).
+
+    Boxes then strictly contain their geometry, which keeps the slab test's
+    ``0 * inf`` case (a ray lying exactly in a box face) away from real geometry.
+    """
+    return xp.nextafter(lo, xp.full_like(lo, -xp.inf)), xp.nextafter(hi, xp.full_like(hi, xp.inf))

@@ -1,0 +1,241 @@
+"""Rays and pinhole cameras, with validation of user input at the API boundary."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._pytree import pytree_dataclass, replace, static_field
+from .geometry import float_dtype
+
+__all__ = ["Rays", "Camera"]
+
+
+def _concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _as_points(name: str, x: Any) -> Any:
+    if not hasattr(x, "shape"):
+        x = np.asarray(x)
+    if x.ndim != 2 or x.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {tuple(x.shape)}")
+    if _concrete(x):
+        x = np.asarray(x)
+        if not np.issubdtype(x.dtype, np.number):
+            raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
+        finite = np.isfinite(x).all(axis=1)
+        if not finite.all():
+            first = int(np.flatnonzero(~finite)[0])
+            raise ValueError(
+                f"{name} must be finite: {int((~finite).sum())} rows hold NaN or inf "
+                f"(first: row {first})"
+            )
+    return x
+
+
+def _as_limit(name: str, x: Any, n: int) -> Any:
+    if not hasattr(x, "shape"):
+        x = np.asarray(x)
+    if x.ndim == 0:
+        x = x.reshape(1)
+    if x.ndim != 1 or x.shape[0] not in (1, n):
+        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {tuple(x.shape)}")
+    if _concrete(x):
+        x = np.asarray(x)
+        if np.isnan(x).any():
+            raise ValueError(f"{name} must not be NaN")
+    return x
+
+
+@pytree_dataclass
+class Rays:
+    """A batch of rays ``origin + t * direction`` for ``t`` in ``[tmin, tmax]``.
+
+    Attributes:
+      origins: ``(N, 3)``.
+      directions: ``(N, 3)``, any non-zero length (not normalized: ``t`` is measured in
+        units of the direction's length, as in trimesh and Embree).
+      tmin, tmax: ``(N,)``; scalars are broadcast.
+
+    The constructor raises ``ValueError`` naming the argument for: shapes other than
+    ``(N, 3)``, origins and directions of different ``N``, NaN or inf in origins or
+    directions, zero-length directions, NaN limits, ``tmin < 0`` and ``tmin > tmax``.
+    Inside ``jit`` the values are not visible and only shapes are checked; there a ray
+    with a NaN component or a zero direction simply misses (``t = inf, prim = -1``), and
+    an empty interval ``tmin > tmax`` misses too.
+    """
+
+    origins: jax.Array
+    directions: jax.Array
+    tmin: jax.Array
+    tmax: jax.Array
+
+    def __init__(self, origins: Any, directions: Any, tmin: Any = 0.0, tmax: Any = jnp.inf):
+        origins = _as_points("origins", origins)
+        directions = _as_points("directions", directions)
+        n = origins.shape[0]
+        if directions.shape[0] != n:
+            raise ValueError(
+                f"origins and directions must have the same N, got {origins.shape[0]} and "
+                f"{directions.shape[0]}"
+            )
+        if _concrete(directions):
+            zero = ~np.any(np.asarray(directions) != 0, axis=1)
+            if zero.any():
+                raise ValueError(
+                    f"directions must be non-zero: {int(zero.sum())} rows are zero vectors "
+                    f"(first: row {int(np.flatnonzero(zero)[0])})"
+                )
+        tmin = _as_limit("tmin", tmin, n)
+        tmax = _as_limit("tmax", tmax, n)
+        if _concrete(tmin) and _concrete(tmax):
+            if (np.asarray(tmin) < 0).any():
+                raise ValueError("tmin must be >= 0")
+            if (np.asarray(tmin) > np.asarray(tmax)).any():
+                raise ValueError("tmin must be <= tmax for every ray")
+        dtype = float_dtype(origins, directions)
+        object.__setattr__(self, "origins", jnp.asarray(origins, dtype))
+        object.__setattr__(self, "directions", jnp.asarray(directions, dtype))
+        object.__setattr__(self, "tmin", jnp.broadcast_to(jnp.asarray(tmin, dtype), (n,)))
+        object.__setattr__(self, "tmax", jnp.broadcast_to(jnp.asarray(tmax, dtype), (n,)))
+
+    @property
+    def count(self) -> int:
+        return int(self.origins.shape[0])
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.origins.dtype
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, index: Any) -> "Rays":
+        """Select rays (NumPy-style index on the ray axis); no re-validation."""
+        return replace(
+            self,
+            origins=self.origins[index],
+            directions=self.directions[index],
+            tmin=self.tmin[index],
+            tmax=self.tmax[index],
+        )
+
+    def at(self, t: jax.Array) -> jax.Array:
+        """``(N, 3)`` points ``origins + t * directions``."""
+        return self.origins + t[:, None] * self.directions
+
+
+def _normalize(name: str, v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or n == 0:
+        raise ValueError(f"{name} must be a finite non-zero vector, got {v.tolist()}")
+    return v / n
+
+
+@pytree_dataclass
+class Camera:
+    """A pinhole camera.
+
+    Attributes:
+      eye: ``(3,)`` position.
+      rotation: ``(3, 3)`` camera-to-world rotation; columns are right, up and backward
+        (the camera looks along ``-rotation[:, 2]``).
+      fov_deg: vertical field of view in degrees, in (0, 180).
+      width, height: image size in pixels (static: they fix array shapes).
+
+    ``eye``, ``rotation`` and ``fov_deg`` are pytree leaves, so a camera can be traced,
+    vmapped and differentiated (camera pose gradients).
+    """
+
+    eye: jax.Array
+    rotation: jax.Array
+    fov_deg: jax.Array
+    width: int = static_field()
+    height: int = static_field()
+
+    @classmethod
+    def look_at(
+        cls,
+        eye: Any,
+        target: Any,
+        up: Any = (0.0, 1.0, 0.0),
+        fov_deg: float = 45.0,
+        width: int = 640,
+        height: int = 480,
+    ) -> "Camera":
+        """A camera at ``eye`` looking at ``target`` with ``up`` pointing up in the image.
+
+        Raises ``ValueError`` naming the argument for non-finite vectors, ``eye ==
+        target``, ``up`` parallel to the view direction, ``fov_deg`` outside (0, 180) and
+        image sizes below 1.
+        """
+        for name, size in (("width", width), ("height", height)):
+            if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or size < 1:
+                raise ValueError(f"{name} must be a positive integer, got {size!r}")
+        fov = float(fov_deg)
+        if not (0.0 < fov < 180.0):
+            raise ValueError(f"fov_deg must lie in (0, 180), got {fov_deg!r}")
+        eye_np = np.asarray(eye, dtype=np.float64).reshape(-1)
+        target_np = np.asarray(target, dtype=np.float64).reshape(-1)
+        up_np = np.asarray(up, dtype=np.float64).reshape(-1)
+        for name, v in (("eye", eye_np), ("target", target_np), ("up", up_np)):
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                raise ValueError(f"{name} must be a finite 3-vector, got {v.tolist()}")
+        if np.array_equal(eye_np, target_np):
+            raise ValueError("target must differ from eye")
+        backward = _normalize("target - eye", eye_np - target_np)
+        right = np.cross(up_np, backward)
+        if np.linalg.norm(right) <= 1e-12 * max(np.linalg.norm(up_np), 1e-300):
+            raise ValueError("up must not be parallel to the view direction (target - eye)")
+        right = right / np.linalg.norm(right)
+        true_up = np.cross(backward, right)
+        rotation = np.stack([right, true_up, backward], axis=1)
+        dtype = float_dtype(np.asarray(eye))
+        return cls._make(
+            jnp.asarray(eye_np, dtype), jnp.asarray(rotation, dtype), jnp.asarray(fov, dtype),
+            int(width), int(height),
+        )
+
+    @classmethod
+    def _make(cls, eye, rotation, fov_deg, width, height) -> "Camera":
+        obj = object.__new__(cls)
+        for k, v in dict(eye=eye, rotation=rotation, fov_deg=fov_deg, width=width,
+                         height=height).items():
+            object.__setattr__(obj, k, v)
+        return obj
+
+    def rays(self) -> Rays:
+        """One unit-length ray per pixel centre, row-major (row 0 is the top of the image).
+
+        ``t`` of a hit is then the distance from the eye.
+        """
+        dtype = self.eye.dtype
+        tan_half = jnp.tan(jnp.deg2rad(self.fov_deg) / 2)
+        aspect = self.width / self.height
+        px = (jnp.arange(self.width, dtype=dtype) + 0.5) / self.width * 2 - 1
+        py = 1 - (jnp.arange(self.height, dtype=dtype) + 0.5) / self.height * 2
+        x = jnp.broadcast_to(px[None, :] * tan_half * aspect, (self.height, self.width))
+        y = jnp.broadcast_to(py[:, None] * tan_half, (self.height, self.width))
+        local = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1).reshape(-1, 3)
+        directions = local @ self.rotation.T
+        directions = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
+        origins = jnp.broadcast_to(self.eye, directions.shape)
+        return make_rays(origins, directions)
+
+
+def make_rays(origins: jax.Array, directions: jax.Array, tmin: Any = 0.0,
+              tmax: Any = jnp.inf) -> Rays:
+    """Rays from arrays jaxcast produced itself (no validation; for internal use)."""
+    n = origins.shape[0]
+    dtype = origins.dtype
+    obj = object.__new__(Rays)
+    object.__setattr__(obj, "origins", origins)
+    object.__setattr__(obj, "directions", directions.astype(dtype))
+    object.__setattr__(obj, "tmin", jnp.broadcast_to(jnp.asarray(tmin, dtype), (n,)))
+    object.__setattr__(obj, "tmax", jnp.broadcast_to(jnp.asarray(tmax, dtype), (n,)))
+    return obj
