@@ -50,14 +50,21 @@ def gather_rows(table: jax.Array, index: jax.Array) -> jax.Array:
 
 
 def test_triangles(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Array,
-                   valid: jax.Array, acc: Accumulator, acc_state: Any, kernel: str) -> Any:
+                   valid: jax.Array, acc: Accumulator, acc_state: Any, kernel: str,
+                   limit: jax.Array | None = None) -> Any:
     """Test each lane's ray against triangle-table row ``row`` where ``valid``.
 
     ``row`` must be in range everywhere (clamp invalid lanes to any real row).
+    ``limit`` (optional, per lane) further caps the accepted ``t``: spatial subdivisions
+    pass the far end of the current cell, so a hit beyond the cell is left for the cell
+    that contains it (where it will be met again) and cannot end the search early.
     """
     coords = gather_rows(table.coords, row)
     tri = tuple(coords[..., k] for k in range(9))
-    hit, t = kernels.intersect(kernel, lanes, tri, acc.limit(acc_state, lanes))
+    t_limit = acc.limit(acc_state, lanes)
+    if limit is not None:
+        t_limit = jnp.minimum(t_limit, limit)
+    hit, t = kernels.intersect(kernel, lanes, tri, t_limit)
     return acc.update(acc_state, valid & hit, t, row)
 
 
