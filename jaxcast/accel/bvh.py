@@ -71,8 +71,13 @@ def _sah_split(bmin, bmax, cent, counts_node, starts_node, bins):
     cnt = np.bincount(flat, minlength=nkeys).reshape(k, 3, bins)
     lo = np.full((nkeys, 3), np.inf)
     hi = np.full((nkeys, 3), -np.inf)
-    np.minimum.at(lo, flat, np.repeat(bmin, 3, axis=0))
-    np.maximum.at(hi, flat, np.repeat(bmax, 3, axis=0))
+    # Segmented min/max by sorting keys (much faster than ufunc.at).
+    by_key = np.argsort(flat, kind="stable")
+    sorted_keys = flat[by_key]
+    first = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+    elem = by_key // 3
+    lo[sorted_keys[first]] = np.minimum.reduceat(bmin[elem], first, axis=0)
+    hi[sorted_keys[first]] = np.maximum.reduceat(bmax[elem], first, axis=0)
     lo = lo.reshape(k, 3, bins, 3)
     hi = hi.reshape(k, 3, bins, 3)
 
@@ -94,6 +99,35 @@ def _sah_split(bmin, bmax, cent, counts_node, starts_node, bins):
     return best_cost, flat_best // (bins - 1), flat_best % (bins - 1), elem_bin
 
 
+def _sah_split_by_size(bmin, bmax, cent, counts_node, starts_node, bins):
+    """:func:`_sah_split` with fewer bins for small nodes.
+
+    Deep levels hold many nodes of a few triangles each; giving each of them ``bins``
+    bins on three axes costs far more than the triangles themselves, and more bins
+    than triangles cannot find better splits.
+    """
+    small_bins = min(bins, 8)
+    small = counts_node <= 4 * small_bins
+    if small.all() or not small.any():
+        return _sah_split(bmin, bmax, cent, counts_node, starts_node,
+                          small_bins if small.all() else bins)
+    k = counts_node.shape[0]
+    cost = np.empty(k)
+    axis = np.empty(k, np.int64)
+    edge = np.empty(k, np.int64)
+    ebin = np.empty(bmin.shape, np.int64)
+    seg = np.repeat(np.arange(k), counts_node)
+    for group, nb in ((small, small_bins), (~small, bins)):
+        nodes = np.flatnonzero(group)
+        elems = np.flatnonzero(group[seg])
+        counts = counts_node[nodes]
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        c, a, e, b = _sah_split(bmin[elems], bmax[elems], cent[elems], counts, starts, nb)
+        cost[nodes], axis[nodes], edge[nodes] = c, a, e
+        ebin[elems] = b
+    return cost, axis, edge, ebin
+
+
 def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int):
     """Binned SAH build, one tree level at a time, vectorized over all nodes of a level.
 
@@ -104,13 +138,14 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int):
     n = lo.shape[0]
     cent = 0.5 * (lo + hi)
     order = np.arange(n)
-    starts, counts, depths, lefts, rights = [0], [n], [0], [-1], [-1]
-    frontier = np.array([0])
+    # Per level: node ids, starts, counts, depth; children are filled in as nodes split.
+    f_ids, f_start, f_count = np.array([0]), np.array([0]), np.array([n])
+    all_start, all_count, all_depth = [f_start], [f_count], [np.zeros(1, np.int64)]
+    all_left, all_right = [], []  # (split node ids, left ids, right ids) per level
+    n_nodes, depth = 1, 0
     # Traversal step vs triangle test cost, relative (pbrt uses 1/8 to 1/2).
     trav_cost = 0.5
-    while frontier.size:
-        f_start = np.array([starts[i] for i in frontier])
-        f_count = np.array([counts[i] for i in frontier])
+    while f_ids.size:
         # Elements of the frontier nodes, node-contiguous.
         offs = np.concatenate([[0], np.cumsum(f_count)[:-1]])
         pos = np.arange(f_count.sum()) - np.repeat(offs - f_start, f_count)
@@ -120,41 +155,43 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int):
         node_hi = np.maximum.reduceat(e_hi, offs, axis=0)
         d = np.maximum(node_hi - node_lo, 0)
         node_area = d[:, 0] * d[:, 1] + d[:, 1] * d[:, 2] + d[:, 2] * d[:, 0]
-        cost, axis, edge, ebin = _sah_split(e_lo, e_hi, e_c, f_count, offs, bins)
+        cost, axis, edge, ebin = _sah_split_by_size(e_lo, e_hi, e_c, f_count, offs, bins)
         with np.errstate(invalid="ignore", divide="ignore"):
             split_cost = trav_cost + np.where(node_area > 0, cost / node_area, f_count)
         leaf = (f_count <= leaf_size) & ((f_count <= split_cost) | ~np.isfinite(cost))
         leaf |= f_count <= 1
         # Nodes too big for a leaf with no usable split (coincident centroids): halve them.
         median = ~leaf & ~np.isfinite(cost)
-        seg = np.repeat(np.arange(frontier.size), f_count)
+        seg = np.repeat(np.arange(f_ids.size), f_count)
         rank = np.arange(pos.size) - offs[seg]
         go_left = np.where(
             median[seg], rank < f_count[seg] // 2,
             ebin[np.arange(pos.size), axis[seg]] <= edge[seg],
         )
-        split = ~leaf
-        keep = split[seg]
+        split = np.flatnonzero(~leaf)
         # Stable partition of each splitting node's range: left part, then right part.
-        sub = np.flatnonzero(keep)
+        sub = np.flatnonzero((~leaf)[seg])
         perm = np.lexsort((~go_left[sub], seg[sub]))
         order[pos[sub]] = tri[sub][perm]
-        n_left = np.bincount(seg[sub], weights=go_left[sub], minlength=frontier.size).astype(np.int64)
-        new_frontier = []
-        for j in np.flatnonzero(split):
-            node = frontier[j]
-            s, c, nl = starts[node], counts[node], int(n_left[j])
-            for cs, cc in ((s, nl), (s + nl, c - nl)):
-                starts.append(cs)
-                counts.append(cc)
-                depths.append(depths[node] + 1)
-                lefts.append(-1)
-                rights.append(-1)
-                new_frontier.append(len(starts) - 1)
-            lefts[node], rights[node] = len(starts) - 2, len(starts) - 1
-        frontier = np.array(new_frontier, dtype=np.int64)
-    nodes = {k: np.asarray(v, dtype=np.int64) for k, v in dict(
-        start=starts, count=counts, left=lefts, right=rights, depth=depths).items()}
+        n_left = np.bincount(seg[sub], weights=go_left[sub], minlength=f_ids.size).astype(np.int64)
+        k = split.size
+        left_ids = n_nodes + 2 * np.arange(k)
+        all_left.append((f_ids[split], left_ids, left_ids + 1))
+        n_nodes += 2 * k
+        depth += 1
+        s, nl = f_start[split], n_left[split]
+        f_ids = np.stack([left_ids, left_ids + 1], axis=1).ravel()
+        f_start = np.stack([s, s + nl], axis=1).ravel()
+        f_count = np.stack([nl, f_count[split] - nl], axis=1).ravel()
+        all_start.append(f_start)
+        all_count.append(f_count)
+        all_depth.append(np.full(f_ids.size, depth, np.int64))
+    left = np.full(n_nodes, -1, np.int64)
+    right = np.full(n_nodes, -1, np.int64)
+    for parent, l_ids, r_ids in all_left:
+        left[parent], right[parent] = l_ids, r_ids
+    nodes = dict(start=np.concatenate(all_start), count=np.concatenate(all_count),
+                 left=left, right=right, depth=np.concatenate(all_depth))
     return order, nodes
 
 
