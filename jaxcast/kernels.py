@@ -27,6 +27,9 @@ The box test is the slab test made conservative as in pbrt-v3/v4 (the far distan
 multiplied by ``1 + 2 gamma_3``); boxes are additionally stored one ulp larger than the
 geometry (see :func:`widen_boxes`), which also makes a zero direction component safe: a
 ray lying exactly in a widened box face cannot touch the geometry inside.
+
+Subnormal numbers may be flushed to zero (XLA's CPU backend does): results for inputs
+within about 1e-38 (float32) of each other are decided as if equal.
 """
 
 from __future__ import annotations
@@ -210,9 +213,15 @@ def intersect(kernel: str, r: RayLanes, tri, t_limit: jax.Array):
 
 
 def widen_boxes(lo, hi, xp=jnp):
-    """Move box faces one ulp outwards (``xp``: ``numpy`` or ``jax.numpy``).
+    """Move box faces outwards by one ulp, and at least by the smallest normal number
+    (``xp``: ``numpy`` or ``jax.numpy``).
 
     Boxes then strictly contain their geometry, which keeps the slab test's
-    ``0 * inf`` case (a ray lying exactly in a box face) away from real geometry.
+    ``0 * inf`` case (a ray lying exactly in a box face) away from real geometry. The
+    minimum step matters at 0: one ulp there is subnormal, and CPUs that flush
+    subnormals to zero (XLA's do) would turn it back into 0.
     """
-    return xp.nextafter(lo, xp.full_like(lo, -xp.inf)), xp.nextafter(hi, xp.full_like(hi, xp.inf))
+    tiny = xp.finfo(lo.dtype).tiny
+    lo = xp.minimum(xp.nextafter(lo, xp.full_like(lo, -xp.inf)), lo - tiny)
+    hi = xp.maximum(xp.nextafter(hi, xp.full_like(hi, xp.inf)), hi + tiny)
+    return lo, hi

@@ -48,7 +48,7 @@ def brute_force(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf,
         oo, dd = o[s:s + chunk, None, :], d[s:s + chunk, None, :]
         p = np.cross(dd, e2[None])
         det = np.einsum("rfk,fk->rf", p, e1)
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             inv = 1.0 / det
             sv = oo - v0[None]
             u = np.einsum("rfk,rfk->rf", sv, p) * inv
@@ -56,8 +56,9 @@ def brute_force(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf,
             w = np.einsum("rfk,rfk->rf", np.broadcast_to(dd, q.shape), q) * inv
             t = np.einsum("fk,rfk->rf", e2, q) * inv
         tol = edge_tolerance
-        ok = (det != 0) & (u >= -tol) & (w >= -tol) & (u + w <= 1 + tol)
-        ok &= (t >= tmin[s:s + chunk, None]) & (t <= tmax[s:s + chunk, None])
+        with np.errstate(invalid="ignore"):
+            ok = (det != 0) & (u >= -tol) & (w >= -tol) & (u + w <= 1 + tol)
+            ok &= (t >= tmin[s:s + chunk, None]) & (t <= tmax[s:s + chunk, None])
         t = np.where(ok, t, np.inf)
         k = np.argmin(t, axis=1)
         rows = np.arange(k.size)

@@ -1,0 +1,227 @@
+"""Hard numerical cases, each named after the failure it guards against."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+import jaxcast as jc
+from reference import brute_force
+
+
+def _inside_points(tm: trimesh.Trimesh, n: int, rng) -> np.ndarray:
+    """Points strictly inside a closed mesh: surface samples pushed inwards, kept only
+    where a float64 parity vote over 3 random directions says inside unanimously."""
+    pts, face = trimesh.sample.sample_surface(tm, 4 * n, seed=int(rng.integers(1 << 30)))
+    scale = np.linalg.norm(tm.extents)
+    pts = pts - tm.face_normals[face] * 0.01 * scale
+    votes = []
+    for _ in range(3):
+        d = rng.normal(size=3)
+        dirs = np.broadcast_to(d / np.linalg.norm(d), pts.shape)
+        # Parity of all crossings: count hits along the ray with the reference.
+        v, f = tm.vertices, tm.faces
+        count = np.zeros(len(pts), int)
+        tmin = np.zeros(len(pts))
+        for _ in range(40):
+            t, p, _, _ = brute_force(v, f, pts, dirs, tmin=tmin)
+            hit = np.isfinite(t)
+            if not hit.any():
+                break
+            count += hit
+            tmin = np.where(hit, t * (1 + 1e-9) + 1e-9 * scale, np.inf)
+        votes.append(count % 2 == 1)
+    inside = np.all(votes, axis=0)
+    return pts[inside][:n]
+
+
+def _vertex_and_edge_targets(tm: trimesh.Trimesh, n: int, rng) -> np.ndarray:
+    verts = tm.vertices[rng.choice(len(tm.vertices), n // 2, replace=False)]
+    edges = tm.edges_unique[rng.choice(len(tm.edges_unique), n - n // 2, replace=False)]
+    mids = tm.vertices[edges].mean(axis=1)
+    return np.concatenate([verts, mids])
+
+
+@pytest.mark.parametrize("mesh_name", ["icosphere", "fandisk"])
+def test_rays_through_vertices_and_edges_do_not_leak_out_of_closed_meshes(mesh_name, fandisk_tm):
+    """From inside a closed mesh, every ray must hit it, also when it is aimed exactly
+    at a vertex or an edge midpoint, where a non-watertight test can slip between the
+    neighbouring triangles (what Embree's default scene does 38-512 times per million
+    such rays)."""
+    rng = np.random.default_rng(3)
+    tm = trimesh.creation.icosphere(subdivisions=3) if mesh_name == "icosphere" else fandisk_tm
+    assert tm.is_watertight
+    origins = np.zeros((1, 3)) if mesh_name == "icosphere" else _inside_points(tm, 4, rng)
+    targets = _vertex_and_edge_targets(tm, 256, rng)
+    o = np.repeat(origins, len(targets), axis=0)
+    d = np.tile(targets, (len(origins), 1)) - o
+    mesh = jc.Mesh.from_trimesh(tm)
+    bvh = jc.BVH.build(mesh)
+    rays = jc.Rays(o.astype(np.float32), d.astype(np.float32))
+    hits = jc.closest_hit(bvh, rays, kernel="watertight")
+    assert np.all(np.asarray(hits.prim) >= 0), "watertight kernel leaked"
+    assert np.all(np.asarray(jc.any_hit(bvh, rays, kernel="watertight")))
+    if mesh_name == "icosphere":
+        # Convex: the ray leaves exactly at the aimed-at point. (In a non-convex mesh a
+        # ray may graze a vertex from inside without crossing and leave farther on.)
+        np.testing.assert_allclose(np.asarray(hits.t), 1.0, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_axis_aligned_rays_with_signed_zero_components_hit_box_faces_and_edges(sign):
+    """Slab tests compute (lo - o) / d; with d = +-0 and o exactly on a box face this
+    is 0 * inf = NaN, which must not cull the box. Rays here run exactly in the planes
+    of the box faces and through its edges."""
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    mesh = jc.Mesh.from_trimesh(box)
+    bvh = jc.BVH.build(mesh)
+    coords = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+    ys, zs = np.meshgrid(coords, coords, indexing="ij")
+    o = np.stack([np.full(ys.size, -3.0), ys.ravel(), zs.ravel()], axis=1)
+    # Direction +x with signed zeros in y and z.
+    d = np.tile([1.0, sign * 0.0, sign * 0.0], (len(o), 1))
+    assert np.all(np.signbit(d[:, 1]) == (sign < 0))
+    hits = jc.closest_hit(bvh, jc.Rays(o, d))
+    ref_t, ref_p, _, _ = brute_force(box.vertices, box.faces, o, d)
+    # Every ray, including those in the y = +-1 and z = +-1 face planes, hits x = -1.
+    assert np.all(np.isfinite(ref_t))
+    np.testing.assert_array_equal(np.isfinite(np.asarray(hits.t)), np.isfinite(ref_t))
+    np.testing.assert_allclose(np.asarray(hits.t), 2.0, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(jc.any_hit(bvh, jc.Rays(o, d))), True)
+    # The reverse direction from the other side.
+    hits = jc.closest_hit(bvh, jc.Rays(o * [-1, 1, 1], -d))
+    np.testing.assert_allclose(np.asarray(hits.t), 2.0, rtol=1e-6)
+
+
+def test_ray_starting_on_a_surface_with_tmin_does_not_hit_itself():
+    """A ray leaving a surface point with tmin > 0 must not report the surface it
+    starts on (self-intersection), and with tmin = 0 it reports it at t = 0."""
+    plane = jc.Mesh([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0],
+                     [-1, -1, 2], [1, -1, 2], [1, 1, 2]],
+                    [[0, 1, 2], [0, 2, 3], [4, 5, 6]])
+    bvh = jc.BVH.build(plane)
+    o = np.array([[0.5, 0.25, 0.0], [-0.3, 0.2, 0.0]])
+    d = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    hits = jc.closest_hit(bvh, jc.Rays(o, d, tmin=1e-4))
+    np.testing.assert_array_equal(np.asarray(hits.prim), [2, -1])
+    np.testing.assert_allclose(float(hits.t[0]), 2.0, rtol=1e-6)
+    at_zero = jc.closest_hit(bvh, jc.Rays(o, d, tmin=0.0))
+    np.testing.assert_array_equal(np.asarray(at_zero.prim) >= 0, True)
+    assert np.all(np.asarray(at_zero.t) == 0)
+
+
+def test_ray_in_the_plane_of_a_triangle_misses_without_nan():
+    """A ray inside a triangle's plane crosses no area: determinant 0, reported as a
+    miss, with no NaN leaking into t, u or v."""
+    mesh = jc.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    bvh = jc.BVH.build(mesh)
+    o = np.array([[-1.0, 0.2, 0.0], [0.2, 0.2, 0.0], [-1.0, 0.0, 0.0]])
+    d = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    for kernel in ("watertight", "moller"):
+        hits = jc.closest_hit(bvh, jc.Rays(o, d), kernel=kernel)
+        np.testing.assert_array_equal(np.asarray(hits.prim), -1)
+        assert np.all(np.isinf(np.asarray(hits.t)))
+        assert not np.isnan(np.asarray(hits.u)).any() and not np.isnan(np.asarray(hits.v)).any()
+
+
+def test_degenerate_triangles_are_never_hit_and_do_not_poison_neighbours():
+    """Zero-area triangles (collinear or repeated vertices) have no interior: never a
+    hit, and no NaN in the tree that would cull their real neighbours."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 2, 0], [0.5, 0.5, 0.0], [3, 0, 0]], float)
+    faces = np.array([[0, 1, 2], [0, 3, 4], [1, 1, 1], [0, 1, 5]])  # 1-3 are degenerate
+    bvh = jc.BVH.build(jc.Mesh(v, faces), leaf_size=1)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.5, 3.5, size=(512, 2))
+    o = np.concatenate([xy, np.ones((512, 1))], axis=1)
+    d = np.tile([0.0, 0.0, -1.0], (512, 1))
+    hits = jc.closest_hit(bvh, jc.Rays(o, d))
+    prim = np.asarray(hits.prim)
+    assert set(np.unique(prim)) <= {-1, 0}
+    inside = (xy[:, 0] > 1e-3) & (xy[:, 1] > 1e-3) & (xy.sum(1) < 1 - 1e-3)
+    np.testing.assert_array_equal(prim[inside], 0)
+    assert np.all(prim[(xy.sum(1) > 1 + 1e-3) | (xy < -1e-3).any(1)] == -1)
+    assert not np.isnan(np.asarray(hits.t)).any()
+
+
+def test_tmin_tmax_select_layers():
+    """Parallel planes at z = 1..4: [tmin, tmax] windows pick the right one, both ends
+    inclusive for any_hit."""
+    quads = []
+    verts = []
+    for k, z in enumerate([1.0, 2.0, 3.0, 4.0]):
+        verts += [[-1, -1, z], [1, -1, z], [1, 1, z], [-1, 1, z]]
+        quads += [[4 * k, 4 * k + 1, 4 * k + 2], [4 * k, 4 * k + 2, 4 * k + 3]]
+    bvh = jc.BVH.build(jc.Mesh(np.array(verts), np.array(quads)))
+    o = np.tile([0.1, 0.2, 0.0], (5, 1))
+    d = np.tile([0.0, 0.0, 1.0], (5, 1))
+    tmin = np.array([0.0, 1.5, 2.0, 3.5, 4.5])
+    tmax = np.array([np.inf, np.inf, 2.0, 3.9, 9.0])
+    hits = jc.closest_hit(bvh, jc.Rays(o, d, tmin=tmin, tmax=tmax))
+    np.testing.assert_allclose(np.asarray(hits.t), [1.0, 2.0, 2.0, np.inf, np.inf])
+    np.testing.assert_array_equal(np.asarray(jc.any_hit(bvh, jc.Rays(o, d, tmin=tmin, tmax=tmax))),
+                                  [True, True, True, False, False])
+
+
+def test_grazing_rays_along_a_closed_mesh_agree_with_float64():
+    """Rays nearly tangent to a sphere: hit/miss decided by tiny margins. Where the
+    float64 answer is not ambiguous, float32 traversal must agree."""
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    bvh = jc.BVH.build(jc.Mesh.from_trimesh(tm))
+    rng = np.random.default_rng(5)
+    n = 1024
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    perp = np.cross(d, rng.normal(size=(n, 3)))
+    perp /= np.linalg.norm(perp, axis=1, keepdims=True)
+    # Impact parameter close to the (inscribed) radius: grazing.
+    b = rng.uniform(0.97, 1.0, size=(n, 1))
+    o = perp * b - d * 3
+    ref = brute_force(tm.vertices, tm.faces, o, d)
+    grow = brute_force(tm.vertices, tm.faces, o, d, edge_tolerance=1e-4)
+    shrink = brute_force(tm.vertices, tm.faces, o, d, edge_tolerance=-1e-4)
+    clear = np.isfinite(grow[0]) == np.isfinite(shrink[0])
+    hits = jc.closest_hit(bvh, jc.Rays(o, d))
+    np.testing.assert_array_equal(np.isfinite(np.asarray(hits.t))[clear], np.isfinite(ref[0])[clear])
+    both = clear & np.isfinite(ref[0])
+    assert both.sum() > 100
+    np.testing.assert_allclose(np.asarray(hits.t)[both], ref[0][both], rtol=1e-5)
+
+
+@pytest.mark.parametrize("scale,offset", [(1e-3, 0.0), (1.0, 1e4), (1e3, 0.0)])
+def test_scaled_and_offset_meshes_keep_their_hits(scale, offset):
+    """Tiny, huge and far-from-origin scenes in float32 keep their hits: the kernels
+    work relative to the ray origin, so what matters is the float32 input itself."""
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(9)
+    o = rng.normal(size=(1024, 3)) * 3
+    d = rng.normal(size=(1024, 3)) * 0.3 - o
+    base = jc.closest_hit(jc.BVH.build(jc.Mesh.from_trimesh(tm)), jc.Rays(o, d))
+    moved = jc.Mesh(tm.vertices * scale + offset, tm.faces)
+    # The reference sees the float32 inputs jaxcast sees (at 1e4, rounding the mesh
+    # itself moves vertices by 1e-3 relative to its size), evaluated in float64.
+    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    args = (f32(moved.vertices), tm.faces, f32(o * scale + offset), f32(d * scale))
+    ref = brute_force(*args)
+    # Rays whose answer survives growing and shrinking every triangle a little.
+    grow, shrink = brute_force(*args, edge_tolerance=1e-3), brute_force(*args, edge_tolerance=-1e-3)
+    sure = (ref[1] >= 0) & (grow[1] == ref[1]) & (shrink[1] == ref[1])
+    assert sure.sum() > 200
+    hits = jc.closest_hit(jc.BVH.build(moved), jc.Rays(args[2], args[3]))
+    np.testing.assert_array_equal(np.asarray(hits.prim)[sure], ref[1][sure])
+    np.testing.assert_allclose(np.asarray(hits.t)[sure], ref[0][sure], rtol=1e-5)
+    if offset == 0:  # pure scaling: the same triangles as the unscaled scene
+        np.testing.assert_array_equal(np.asarray(base.prim)[sure], ref[1][sure])
+
+
+def test_one_ray_alone_equals_the_same_ray_in_a_batch(fandisk_bvh, fandisk_rays):
+    """Batching, lane refill and padding must not change a ray's answer."""
+    o, d = fandisk_rays
+    batch = jc.closest_hit(fandisk_bvh, jc.Rays(o, d))
+    for i in (0, 17, 1023):
+        alone = jc.closest_hit(fandisk_bvh, jc.Rays(o[i:i + 1], d[i:i + 1]))
+        assert int(alone.prim[0]) == int(batch.prim[i])
+        assert float(alone.t[0]) == float(batch.t[i])
+    small_pool = jc.closest_hit(fandisk_bvh, jc.Rays(o, d), pool_size=100)
+    np.testing.assert_array_equal(np.asarray(small_pool.prim), np.asarray(batch.prim))
+    np.testing.assert_array_equal(np.asarray(small_pool.t), np.asarray(batch.t))

@@ -1,0 +1,355 @@
+"""jaxcast.trimesh.RayMeshIntersector against trimesh's own engines.
+
+Every call here traces at most 256 rays, so each (mesh, query) pair compiles one
+program (rays are padded to the 256 bucket); fixtures are module-scoped so the
+intersectors, and their cached BVHs, are shared between tests.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from trimesh.ray.ray_triangle import RayMeshIntersector as NumpyEngine
+
+from jaxcast.trimesh import RayMeshIntersector
+from reference import load_trimesh
+
+try:
+    from trimesh.ray.ray_pyembree import RayMeshIntersector as EmbreeEngine
+except Exception:  # embreex not installed
+    EmbreeEngine = None
+
+
+def cavity_mesh() -> trimesh.Trimesh:
+    """A 2x2x2 box with a 1x1x1 cavity: a boolean difference if trimesh has a backend,
+    else the outer box plus the inner box with inverted faces (the same solid)."""
+    outer = trimesh.creation.box(extents=(2, 2, 2))
+    inner = trimesh.creation.box(extents=(1, 1, 1))
+    try:
+        return outer.difference(inner)
+    except Exception:
+        inner.invert()
+        return trimesh.util.concatenate([outer, inner])
+
+
+MESHES = {
+    "box": lambda: trimesh.creation.box(extents=(1.0, 2.0, 3.0)),
+    "icosphere": lambda: trimesh.creation.icosphere(subdivisions=2),
+    "cylinder": lambda: trimesh.creation.cylinder(radius=1.0, height=2.0, sections=16),
+    "uv_sphere": lambda: trimesh.creation.uv_sphere(radius=1.0, count=[12, 12]),
+    "cavity": cavity_mesh,
+    "fandisk": lambda: load_trimesh("fandisk"),
+    "rocker-arm": lambda: load_trimesh("rocker-arm"),
+}
+
+
+@pytest.fixture(scope="module")
+def engines():
+    """name -> (mesh, jaxcast engine, trimesh numpy engine, embree engine or None)."""
+    out = {}
+    for name, make in MESHES.items():
+        mesh = make()
+        out[name] = (mesh, RayMeshIntersector(mesh), NumpyEngine(mesh),
+                     EmbreeEngine(mesh) if EmbreeEngine is not None else None)
+    return out
+
+
+def random_rays(mesh, n, seed):
+    rng = np.random.default_rng(seed)
+    c, r = mesh.bounds.mean(axis=0), float(np.linalg.norm(mesh.extents))
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = c + dirs * r
+    targets = c + rng.normal(size=(n, 3)) * 0.25 * mesh.extents
+    return origins, targets - origins
+
+
+def ray_t(origins, directions, index_ray, locations):
+    d = directions[index_ray]
+    return np.einsum("ij,ij->i", locations - origins[index_ray], d) / np.einsum("ij,ij->i", d, d)
+
+
+def per_ray_distances(origins, directions, index_ray, locations, n, merge=None):
+    """Sorted hit distances per ray; with ``merge``, distances closer than it are one."""
+    t = ray_t(origins, directions, index_ray, locations)
+    out = []
+    for i in range(n):
+        ti = np.sort(t[index_ray == i])
+        if merge is not None and ti.size:
+            ti = ti[np.concatenate([[True], np.diff(ti) > merge])]
+        out.append(ti)
+    return out
+
+
+@pytest.mark.parametrize("name", list(MESHES))
+def test_first_hit_matches_trimesh_engines(engines, name):
+    mesh, ours, numpy_engine, embree_engine = engines[name]
+    origins, directions = random_rays(mesh, 96, seed=1)
+    first = ours.intersects_first(origins, directions)
+    assert first.shape == (96,) and first.dtype == np.int64
+    reference = numpy_engine.intersects_first(origins, directions)
+    np.testing.assert_array_equal(first >= 0, reference >= 0)
+    # Same face, or (at an edge, where either face is right) the same distance.
+    _, ray_ours, loc_ours = ours.intersects_id(origins, directions, multiple_hits=False,
+                                               return_locations=True)
+    np.testing.assert_array_equal(ray_ours, np.flatnonzero(first >= 0))
+    t_ours = ray_t(origins, directions, ray_ours, loc_ours)
+    tri_ref, ray_ref, loc_ref = numpy_engine.intersects_id(origins, directions, multiple_hits=False,
+                                                           return_locations=True)
+    t_ref = ray_t(origins, directions, ray_ref, loc_ref)[np.argsort(ray_ref)]
+    np.testing.assert_allclose(t_ours, t_ref, rtol=1e-5, atol=1e-6 * mesh.scale)
+    assert np.mean(first == reference) > 0.95
+    if embree_engine is not None:
+        np.testing.assert_array_equal(first >= 0, embree_engine.intersects_first(origins, directions) >= 0)
+    np.testing.assert_array_equal(ours.intersects_any(origins, directions), first >= 0)
+
+
+@pytest.mark.parametrize("name", list(MESHES))
+def test_multiple_hits_match_trimesh_engines(engines, name):
+    mesh, ours, numpy_engine, embree_engine = engines[name]
+    n = 96
+    origins, directions = random_rays(mesh, n, seed=2)
+    tri, ray, loc = ours.intersects_id(origins, directions, multiple_hits=True, return_locations=True)
+    assert tri.dtype == np.int64 and ray.dtype == np.int64 and loc.shape == (tri.size, 3)
+    # Grouped by ray, nearest first.
+    t = ray_t(origins, directions, ray, loc)
+    assert np.all(np.diff(ray) >= 0)
+    assert np.all(np.diff(t)[np.diff(ray) == 0] >= 0)
+    ours_t = per_ray_distances(origins, directions, ray, loc, n)
+    # trimesh's numpy engine reports both faces at an edge: merge equal distances.
+    tri_r, ray_r, loc_r = numpy_engine.intersects_id(origins, directions, multiple_hits=True,
+                                                     return_locations=True)
+    ref_t = per_ray_distances(origins, directions, ray_r, loc_r, n, merge=1e-9 * mesh.scale)
+    for i in range(n):
+        assert ours_t[i].size == ref_t[i].size, f"ray {i}: {ours_t[i]} vs {ref_t[i]}"
+        np.testing.assert_allclose(ours_t[i], ref_t[i], rtol=1e-5, atol=1e-6 * mesh.scale)
+    if embree_engine is not None:
+        _, ray_e = embree_engine.intersects_id(origins, directions, multiple_hits=True)
+        np.testing.assert_array_equal(np.bincount(ray, minlength=n), np.bincount(ray_e, minlength=n))
+    # intersects_location is intersects_id with locations, reordered.
+    loc2, ray2, tri2 = ours.intersects_location(origins, directions)
+    np.testing.assert_array_equal(tri2, tri)
+    np.testing.assert_array_equal(ray2, ray)
+    np.testing.assert_allclose(loc2, loc)
+
+
+def test_locations_lie_on_their_rays(engines):
+    mesh, ours, _, _ = engines["rocker-arm"]
+    origins, directions = random_rays(mesh, 96, seed=3)
+    loc, ray, tri = ours.intersects_location(origins, directions)
+    assert ray.size > 50
+    d = directions[ray] / np.linalg.norm(directions[ray], axis=1, keepdims=True)
+    off = loc - origins[ray]
+    along = np.einsum("ij,ij->i", off, d)
+    perp = np.linalg.norm(off - along[:, None] * d, axis=1)
+    assert np.all(along >= 0)
+    assert perp.max() <= 1e-9 * mesh.scale
+    # ... and on their triangle (its plane, within its bounds).
+    tris = mesh.triangles[tri]
+    plane = np.abs(np.einsum("ij,ij->i", loc - tris[:, 0], mesh.face_normals[tri]))
+    assert plane.max() <= 1e-9 * mesh.scale
+    assert np.all(loc >= tris.min(axis=1) - 1e-6 * mesh.scale)
+    assert np.all(loc <= tris.max(axis=1) + 1e-6 * mesh.scale)
+
+
+def box_special_rays(mesh):
+    """Rays from outside through every corner and edge midpoint of a box, each aimed at
+    the centre (so it enters at that corner or edge and leaves at the opposite one)."""
+    corners = trimesh.bounds.corners(mesh.bounds)
+    edges = mesh.vertices[mesh.edges_unique]
+    targets = np.vstack([corners, edges.mean(axis=1)])
+    c = mesh.bounds.mean(axis=0)
+    origins = c + 3 * (targets - c)
+    return origins, c - origins
+
+
+def test_rays_through_box_edges_and_corners_hit(engines):
+    mesh, ours, _, _ = engines["box"]
+    origins, directions = box_special_rays(mesh)
+    assert np.all(ours.intersects_first(origins, directions) >= 0)
+    assert np.all(ours.intersects_any(origins, directions))
+    # Also rays parallel to the axes through the edges, from both sides.
+    lo, hi = mesh.bounds
+    edge_points = np.array([[x, y, 0.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    o = np.vstack([edge_points + [0, 0, -10], edge_points + [0, 0, 10]])
+    d = np.vstack([np.tile([0, 0, 1.0], (4, 1)), np.tile([0, 0, -1.0], (4, 1))])
+    assert np.all(ours.intersects_first(o, d) >= 0)
+
+
+def test_box_edge_and_corner_crossings_counted_once(engines):
+    mesh, ours, numpy_engine, _ = engines["box"]
+    origins, directions = box_special_rays(mesh)
+    n = len(origins)
+    tri, ray = ours.intersects_id(origins, directions)
+    np.testing.assert_array_equal(np.bincount(ray, minlength=n), 2)
+    # trimesh's numpy engine reports every face at a corner or edge.
+    _, ray_r = numpy_engine.intersects_id(origins, directions)
+    assert np.all(np.bincount(ray_r, minlength=n) >= 2)
+    assert np.bincount(ray_r, minlength=n).sum() > 2 * n
+
+
+def test_cylinder_axis_rays_hit_exactly_twice(engines):
+    mesh, ours, _, _ = engines["cylinder"]
+    sections = 16
+    radius = np.concatenate([[0.0], np.linspace(0.05, 0.95, 7)])  # apothem 0.98
+    # Angles on the cap fan's radial edges and between them.
+    angle = np.arange(2 * sections) * np.pi / sections
+    r, a = np.meshgrid(radius, angle)
+    x, y = (r * np.cos(a)).ravel(), (r * np.sin(a)).ravel()
+    n = x.size
+    origins = np.column_stack([x, y, np.full(n, -5.0)])
+    up = np.tile([0, 0, 1.0], (n, 1))
+    for o, d in ((origins, up), (origins * [1, 1, -1], -up)):
+        tri, ray, loc = ours.intersects_id(o, d, return_locations=True)
+        np.testing.assert_array_equal(np.bincount(ray, minlength=n), 2)
+        np.testing.assert_allclose(np.sort(loc[:, 2].reshape(n, 2), axis=1),
+                                   np.tile([-1.0, 1.0], (n, 1)), atol=1e-12)
+
+
+def test_single_ray_same_as_in_batch(engines):
+    mesh, ours, _, _ = engines["fandisk"]
+    origins, directions = random_rays(mesh, 64, seed=4)
+    first = ours.intersects_first(origins, directions)
+    tri, ray = ours.intersects_id(origins, directions)
+    for i in (0, 7, 31, 63):
+        assert ours.intersects_first(origins[i:i + 1], directions[i:i + 1])[0] == first[i]
+        tri_i, ray_i = ours.intersects_id(origins[i:i + 1], directions[i:i + 1])
+        np.testing.assert_array_equal(tri_i, tri[ray == i])
+        np.testing.assert_array_equal(ray_i, 0)
+
+
+def test_contains_sphere_ground_truth(engines):
+    mesh, ours, _, _ = engines["icosphere"]
+    rng = np.random.default_rng(5)
+    dirs = rng.normal(size=(200, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    radius = np.concatenate([rng.uniform(0, 0.9, 100), rng.uniform(1.01, 2.0, 100)])
+    points = dirs * radius[:, None]
+    inside = ours.contains_points(points)
+    assert inside.dtype == bool and inside.shape == (200,)
+    np.testing.assert_array_equal(inside, radius < 1)
+    # mesh.contains routes to mesh.ray.
+    copy = mesh.copy()
+    copy.ray = RayMeshIntersector(copy)
+    np.testing.assert_array_equal(copy.contains(points), radius < 1)
+    # Vertices (on the surface) count as inside.
+    assert np.all(ours.contains_points(mesh.vertices[:40]))
+
+
+def winding_number(mesh, points):
+    """Generalized winding number in float64 (Van Oosterom and Strackee's solid angle)."""
+    tri = mesh.triangles[None] - points[:, None, None, :]  # (P, F, 3, 3)
+    a, b, c = tri[:, :, 0], tri[:, :, 1], tri[:, :, 2]
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    num = np.einsum("pfk,pfk->pf", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("pfk,pfk->pf", a, b) * lc + np.einsum("pfk,pfk->pf", b, c) * la
+           + np.einsum("pfk,pfk->pf", c, a) * lb)
+    return np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+
+
+def test_contains_where_the_first_ray_meets_vertices_and_edges(engines):
+    """Points whose first containment ray passes (to rounding) through a vertex or an
+    edge midpoint; ground truth from the winding number."""
+    from jaxcast.query import CONTAINS_DIRECTIONS
+
+    mesh, ours, _, _ = engines["icosphere"]
+    d = CONTAINS_DIRECTIONS[0] / np.linalg.norm(CONTAINS_DIRECTIONS[0])
+    special = np.vstack([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])[:120]
+    points = np.vstack([special - 0.3 * d, special - 1.5 * d])[:256]
+    truth = winding_number(mesh, points) > 0.5
+    assert 0 < truth.sum() < truth.size
+    np.testing.assert_array_equal(ours.contains_points(points), truth)
+
+
+def test_cavity_is_outside(engines):
+    mesh, ours, _, _ = engines["cavity"]
+    points = np.array([[0.0, 0.0, 0.0], [0.1, -0.2, 0.3], [0.75, 0.0, 0.0], [0.0, -0.8, 0.1],
+                       [1.5, 0.0, 0.0], [0.0, 0.0, -3.0]])
+    np.testing.assert_array_equal(ours.contains_points(points), [False, False, True, True, False, False])
+    # A ray from the cavity outwards crosses the inner wall and the outer wall.
+    _, ray = ours.intersects_id(np.zeros((1, 3)), np.array([[1.0, 0.2, 0.1]]))
+    assert ray.size == 2
+
+
+def test_empty_inputs(engines):
+    _, ours, _, _ = engines["box"]
+    e = np.zeros((0, 3))
+    tri, ray = ours.intersects_id(e, e)
+    assert tri.shape == (0,) and ray.shape == (0,) and tri.dtype == ray.dtype == np.int64
+    tri, ray, loc = ours.intersects_id(e, e, return_locations=True)
+    assert loc.shape == (0, 3) and loc.dtype == np.float64
+    loc, ray, tri = ours.intersects_location(e, e)
+    assert loc.shape == (0, 3) and ray.shape == (0,) and tri.shape == (0,)
+    assert ours.intersects_first(e, e).shape == (0,) and ours.intersects_first(e, e).dtype == np.int64
+    assert ours.intersects_any(e, e).shape == (0,) and ours.intersects_any(e, e).dtype == bool
+    assert ours.contains_points(e).shape == (0,)
+    # Rays that miss everything: empty hit lists, -1 and False.
+    o, d = np.array([[10.0, 10, 10]]), np.array([[1.0, 0, 0]])
+    tri, ray, loc = ours.intersects_id(o, d, return_locations=True)
+    assert tri.shape == (0,) and loc.shape == (0, 3)
+    assert ours.intersects_first(o, d).tolist() == [-1]
+    assert ours.intersects_any(o, d).tolist() == [False]
+    # A zero direction hits nothing (as in trimesh's engines).
+    assert ours.intersects_first(np.zeros((1, 3)), np.zeros((1, 3))).tolist() == [-1]
+
+
+def test_max_hits_and_retrace_of_full_rays():
+    """Rays through 20 parallel plates need more than the first 8 hit slots."""
+    plates = [trimesh.creation.box(extents=(2, 2, 0.01)).apply_translation([0, 0, z])
+              for z in np.arange(20) * 0.1]
+    mesh = trimesh.util.concatenate(plates)
+    ours = RayMeshIntersector(mesh)
+    o, d = np.array([[0.1, 0.2, -1.0], [0.3, 0.1, 5.0]]), np.array([[0, 0, 1.0], [0.01, 0, -1]])
+    tri, ray = ours.intersects_id(o, d)
+    np.testing.assert_array_equal(np.bincount(ray), [40, 40])
+    tri, ray = ours.intersects_id(o, d, max_hits=5)
+    np.testing.assert_array_equal(np.bincount(ray), [5, 5])
+    _, ray, loc = ours.intersects_id(o, d, max_hits=12, return_locations=True)
+    np.testing.assert_array_equal(np.bincount(ray), [12, 12])
+    np.testing.assert_allclose(loc[:12, 2], np.repeat(np.arange(6) * 0.1, 2) + np.tile([-0.005, 0.005], 6),
+                               atol=1e-9)
+
+
+def test_bvh_cached_and_rebuilt_when_mesh_changes():
+    mesh = trimesh.creation.box()
+    ours = RayMeshIntersector(mesh)
+    o, d = np.array([[0.0, 0.0, -5.0]]), np.array([[0, 0, 1.0]])
+    _, _, loc = ours.intersects_id(o, d, multiple_hits=False, return_locations=True)
+    bvh = ours._accel["bvh"]
+    ours.intersects_first(o, d)
+    assert ours._accel["bvh"] is bvh
+    mesh.vertices = mesh.vertices * 2
+    _, _, loc2 = ours.intersects_id(o, d, multiple_hits=False, return_locations=True)
+    assert ours._accel["bvh"] is not bvh
+    np.testing.assert_allclose(loc[0, 2], -0.5)
+    np.testing.assert_allclose(loc2[0, 2], -1.0)
+
+
+def test_bad_input_names_the_argument(engines):
+    _, ours, _, _ = engines["box"]
+    good = np.zeros((2, 3))
+    with pytest.raises(ValueError, match="ray_origins"):
+        ours.intersects_first(np.zeros((2, 2)), good)
+    with pytest.raises(ValueError, match="ray_directions"):
+        ours.intersects_id(good, np.full((2, 3), np.nan))
+    with pytest.raises(ValueError, match="same shape"):
+        ours.intersects_any(good, np.ones((3, 3)))
+    with pytest.raises(ValueError, match="max_hits"):
+        ours.intersects_id(good, np.ones((2, 3)), max_hits=0)
+    with pytest.raises(ValueError, match="points"):
+        ours.contains_points(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="points"):
+        ours.contains_points(np.array([[np.inf, 0, 0]]))
+    with pytest.raises(ValueError, match="mesh"):
+        RayMeshIntersector(np.zeros((3, 3)))
+
+
+def test_module_does_not_shadow_trimesh():
+    import importlib
+
+    import jaxcast.trimesh as ours_module
+
+    assert importlib.import_module("trimesh") is trimesh
+    assert trimesh.__file__ != ours_module.__file__
+    assert hasattr(trimesh, "Trimesh")
