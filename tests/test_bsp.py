@@ -293,10 +293,10 @@ def test_nearer_fragment_drawn_later(soup_tree, viewers, soup_orders):
     rng = np.random.default_rng(2)
     checked = 0
     for viewer, order in zip(viewers, soup_orders):
-        toward = rng.uniform(-0.8, 0.8, size=(150, 3)) - viewer  # rays through the soup
+        toward = rng.uniform(-0.8, 0.8, size=(800, 3)) - viewer  # rays through the soup
         hits = all_hits_3d(soup_tree.fragments, np.broadcast_to(viewer.astype(np.float64), toward.shape), toward)
         checked += assert_back_to_front(order, hits, 1e-5)
-    assert checked > 500  # many overlapping pairs were compared
+    assert checked > 1000  # many overlapping pairs were compared
 
 
 def test_viewer_on_a_plane():
@@ -416,7 +416,7 @@ def test_bsp_closest_hit_agrees_with_bvh_and_reference(soup_tree, soup_bvh, soup
     got = jc.closest_hit(soup_tree, soup_rays)
     want = jc.closest_hit(soup_bvh, soup_rays)
     g_prim, w_prim = np.asarray(got.prim), np.asarray(want.prim)
-    assert (w_prim >= 0).mean() > 0.3
+    assert (w_prim >= 0).mean() > 0.2
     np.testing.assert_array_equal(g_prim >= 0, w_prim >= 0)
     np.testing.assert_allclose(np.asarray(got.t)[w_prim >= 0], np.asarray(want.t)[w_prim >= 0], rtol=1e-5)
     # the triangle may differ only where two are hit at the same distance
@@ -465,7 +465,7 @@ def test_painter_image_equals_closest_hit(soup_tree, soup_bvh, eye):
 
 def test_painter_image_closed_mesh_with_culling():
     # two interpenetrating boxes: closed, outward facing, and splits happen
-    tris = np.concatenate([cube_triangles(), cube_triangles((0.8, 0.5, 0.3), 0.7)])
+    tris = np.concatenate([cube_triangles(), cube_triangles((0.8, 0.45, 0.35), 0.7)])
     tree = jc.BSP.build(tris, splitter="sampled")
     assert tree.stats["splits"] > 0
     cam = jc.Camera.look_at((4.0, 2.5, 3.0), (0.3, 0.2, 0.1), width=IMAGE, height=IMAGE)

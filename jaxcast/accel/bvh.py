@@ -372,7 +372,9 @@ class BVH:
             raise ValueError("vertices must be finite")
         dtype = float_dtype(vertices, self.triangles.coords)
         coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
-        bounds = _refit_bounds(coords, self.node_children, self.leaf_rows, self.levels)
+        # Boxes only steer traversal, which carries no gradient.
+        bounds = _refit_bounds(jax.lax.stop_gradient(coords), self.node_children,
+                               self.leaf_rows, self.levels)
         return replace(self, triangles=replace(self.triangles, coords=coords), node_bounds=bounds)
 
     @property
