@@ -1,0 +1,68 @@
+"""Helpers shared by the benchmarks: meshes, camera rays, timing, machine description."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from typing import Callable
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+BUNNY = os.path.join(HERE, "data", "stanford-bunny.obj")
+RESULTS = os.path.join(HERE, "results")
+
+
+def machine() -> str:
+    import jax
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+            f"JAX {jax.__version__} ({jax.default_backend()})")
+
+
+def camera_rays(mesh, width: int, height: int, fov_deg: float = 40.0,
+                view=(0.0, 0.0, 1.0)):
+    """Pinhole rays framing the mesh's bounding sphere, as NumPy float32 arrays."""
+    import jaxcast as jc
+
+    lo, hi = mesh.bounds()
+    center = (lo + hi) / 2
+    radius = float(np.max(np.linalg.norm(np.asarray(mesh.vertices) - center, axis=1)))
+    view = np.asarray(view, float) / np.linalg.norm(view)
+    eye = center + view * radius / np.sin(np.deg2rad(fov_deg) / 2)
+    cam = jc.Camera.look_at(eye, center, fov_deg=fov_deg, width=width, height=height)
+    rays = cam.rays()
+    return np.asarray(rays.origins), np.asarray(rays.directions)
+
+
+def random_rays(mesh, n: int, seed: int = 0):
+    """Incoherent rays: random points on a sphere around the mesh towards random points
+    inside its box."""
+    rng = np.random.default_rng(seed)
+    lo, hi = mesh.bounds()
+    center, r = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    origins = center + u * r
+    targets = rng.uniform(lo, hi, size=(n, 3))
+    return origins.astype(np.float32), (targets - origins).astype(np.float32)
+
+
+def median_time(fn: Callable[[], object], repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
