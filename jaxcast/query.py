@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import kernels
+from .accel.base import select_lanes
 from .rays import Rays
 
 __all__ = ["Hits", "closest_hit", "any_hit", "DEFAULT_POOL_SIZE"]
@@ -118,14 +119,6 @@ def _lanes_for(table: jax.Array, ids: jax.Array) -> kernels.RayLanes:
     return kernels.prepare_lanes(row[:, 0:3], row[:, 3:6], tmin, tmax)
 
 
-def _select(mask: jax.Array, new: Any, old: Any) -> Any:
-    def pick(a, b):
-        m = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim))
-        return jnp.where(m, a, b)
-
-    return jax.tree_util.tree_map(pick, new, old)
-
-
 def _trace(accel, table: jax.Array, acc, kernel: str, pool_size: int):
     """Run accumulator ``acc`` for every ray of ``table`` (see :func:`_ray_table`).
 
@@ -145,18 +138,17 @@ def _trace(accel, table: jax.Array, acc, kernel: str, pool_size: int):
     acc_state = acc.init(lanes)
     out = jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), acc_state)
 
-    def refill(carry, finished):
-        ids, nxt, lanes, state, acc_state, out = carry
+    def refill(ids, nxt, lanes, acc_state, out, finished):
         out = jax.tree_util.tree_map(
             lambda o, x: o.at[jnp.where(finished, ids, n)].set(x, mode="drop"), out, acc_state)
         rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
         ids = jnp.where(finished, jnp.minimum(nxt + rank, n), ids)
         nxt = jnp.minimum(nxt + jnp.sum(finished, dtype=jnp.int32), n)
-        new_lanes = _lanes_for(table, ids)
-        lanes = _select(finished, new_lanes, lanes)
-        state = _select(finished, accel.traversal_init(new_lanes), state)
-        acc_state = _select(finished, acc.init(new_lanes), acc_state)
-        return ids, nxt, lanes, state, acc_state, out
+        lanes = select_lanes(finished, _lanes_for(table, ids), lanes)
+        return ids, nxt, lanes, out, finished
+
+    def keep(ids, nxt, lanes, acc_state, out, finished):
+        return ids, nxt, lanes, out, jnp.zeros_like(finished)
 
     def cond(carry):
         return jnp.any(carry[0] < n)
@@ -166,9 +158,13 @@ def _trace(accel, table: jax.Array, acc, kernel: str, pool_size: int):
         state, acc_state = accel.traversal_step(state, lanes, acc, acc_state, kernel)
         finished = (ids < n) & ~(accel.traversal_active(state) & ~acc.done(acc_state))
         count = jnp.sum(finished, dtype=jnp.int32)
-        carry = ids, nxt, lanes, state, acc_state, out
         go = (count >= threshold) | ((nxt >= n) & (count > 0))
-        return jax.lax.cond(go, refill, lambda c, f: c, carry, finished)
+        # Only small per-lane arrays pass through the cond: its outputs are copied.
+        ids, nxt, lanes, out, restarted = jax.lax.cond(
+            go, refill, keep, ids, nxt, lanes, acc_state, out, finished)
+        state = accel.traversal_restart(state, restarted, lanes)
+        acc_state = select_lanes(restarted, acc.init(lanes), acc_state)
+        return ids, nxt, lanes, state, acc_state, out
 
     carry = (ids, jnp.int32(p), lanes, state, acc_state, out)
     return jax.lax.while_loop(cond, body, carry)[-1]
@@ -250,3 +246,266 @@ def any_hit(accel: Any, rays: Rays, kernel: str = "watertight", *,
     """
     _check(accel, rays, kernel, pool_size)
     return _any_hit(accel, rays, kernel=kernel, pool_size=int(pool_size))
+
+
+# --- multi-hit and inside/outside queries (issue 6) -----------------------------------
+# Appended as a block; the code above is shared with other queries and left as is.
+from .geometry import float_dtype as _float_dtype  # noqa: E402
+from .rays import _as_points, make_rays  # noqa: E402
+
+__all__ += ["all_hits", "count_hits", "contains", "KNearestAccumulator"]
+
+# Two hits on one ray count as one crossing when they face the same way and their
+# distances differ by at most DEDUP_ULPS units of roundoff of the ray's coordinate
+# scale (see KNearestAccumulator). 32 ulps is far above the few ulps the watertight
+# kernel's t differs by between the two faces of an edge, and far below any feature.
+DEDUP_ULPS = 32
+# Directions of the containment rays: fixed (reproducible), far from the axes, the
+# diagonals and each other, so a point's three rays rarely meet special geometry at
+# once. The first is trimesh's default contains_points direction.
+CONTAINS_DIRECTIONS = np.array([
+    [0.4395064455, 0.617598629942, 0.652231566745],
+    [-0.7212152286, 0.1549738411, 0.6751329877],
+    [0.2213548910, -0.8713921517, 0.4379021563],
+])
+
+
+def _coordinate_scale(accel, dtype) -> jax.Array:
+    """Largest coordinate magnitude of the mesh: rounding in the kernels is relative to it."""
+    return jnp.max(jnp.abs(jax.lax.stop_gradient(accel.triangles.coords).astype(dtype)))
+
+
+class KNearestAccumulator:
+    """Keeps the ``k`` nearest distinct crossings per lane, sorted by ``t``.
+
+    State per lane: ``t, row, prim, facing`` of shape ``(P, k)`` (unused slots: ``t =
+    inf``, ``row = prim = -1``) plus the ray's direction and its tolerance ``slack``.
+    Once ``k`` slots are full, :meth:`limit` is the ``k``-th distance, so traversal prunes
+    everything farther.
+
+    Deduplication (the rule ``all_hits`` documents): a ray through a shared edge or
+    vertex may be reported by every face there, at distances equal up to rounding. A
+    new hit is the same crossing as a kept one when both faces *face the same way* along
+    the ray (sign of ``normal . direction``) and ``|t - t_kept| <= DEDUP_ULPS * eps *
+    slack``, ``slack = (max|origin| + max|mesh coordinate|) / max|direction|`` (the
+    scale the kernel's rounding is relative to, so the rule is scale-free). Of such a
+    group the face with the smallest input index is kept, whichever order traversal met
+    them in. Faces of opposite facing are never merged: a ray grazing a silhouette edge
+    keeps its entry and exit (an even count, as parity needs), and two bodies touching
+    face to face keep both walls.
+    """
+
+    def __init__(self, k: int, triangles, scale: jax.Array):
+        self.k = int(k)
+        self.coords = triangles.coords
+        self.prim = triangles.prim
+        self.scale = scale
+
+    def init(self, lanes):
+        shape = lanes.ox.shape + (self.k,)
+        dtype = lanes.ox.dtype
+        origin = jnp.maximum(jnp.maximum(jnp.abs(lanes.ox), jnp.abs(lanes.oy)), jnp.abs(lanes.oz))
+        length = jnp.maximum(jnp.maximum(jnp.abs(lanes.dx), jnp.abs(lanes.dy)), jnp.abs(lanes.dz))
+        eps = float(np.finfo(dtype).eps)
+        slack = DEDUP_ULPS * eps * (origin + self.scale.astype(dtype)) / length
+        return dict(t=jnp.full(shape, jnp.inf, dtype), row=jnp.full(shape, -1, jnp.int32),
+                    prim=jnp.full(shape, -1, jnp.int32), facing=jnp.zeros(shape, jnp.int8),
+                    dx=lanes.dx, dy=lanes.dy, dz=lanes.dz, slack=slack)
+
+    def limit(self, state, lanes):
+        return jnp.minimum(state["t"][..., -1], lanes.tmax)
+
+    def update(self, state, hit, t, row):
+        k = self.k
+        c = self.coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+        c = c.astype(t.dtype)
+        e1 = [c[..., 3 + i] - c[..., i] for i in range(3)]
+        e2 = [c[..., 6 + i] - c[..., i] for i in range(3)]
+        nx = e1[1] * e2[2] - e1[2] * e2[1]
+        ny = e1[2] * e2[0] - e1[0] * e2[2]
+        nz = e1[0] * e2[1] - e1[1] * e2[0]
+        facing = jnp.sign(nx * state["dx"] + ny * state["dy"] + nz * state["dz"]).astype(jnp.int8)
+        prim = self.prim.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+
+        st, srow, sprim, sface = state["t"], state["row"], state["prim"], state["facing"]
+        t_ = t[..., None]
+        same = ((jnp.abs(st - t_) <= state["slack"][..., None]) & (sface == facing[..., None])
+                & (srow >= 0))
+        dup = jnp.any(same, axis=-1)
+        # A duplicate from a lower-indexed face takes over its group's slot (keeping
+        # that slot's t, so the order stays sorted).
+        first = jnp.argmax(same, axis=-1)
+        slot = jnp.arange(k)
+        take = (hit & dup)[..., None] & (slot == first[..., None]) & (prim[..., None] < sprim)
+        srow = jnp.where(take, row[..., None], srow)
+        sprim = jnp.where(take, prim[..., None], sprim)
+        # Otherwise insert in order of (t, prim); the last slot falls off when full.
+        before = (st < t_) | ((st == t_) & (sprim < prim[..., None]))
+        pos = jnp.sum(before, axis=-1)
+        insert = hit & ~dup & (pos < k)
+        pos_ = pos[..., None]
+
+        def shifted(old, new):
+            prev = jnp.concatenate([old[..., :1], old[..., :-1]], axis=-1)
+            out = jnp.where(slot < pos_, old, jnp.where(slot == pos_, new[..., None], prev))
+            return jnp.where(insert[..., None], out, old)
+
+        return dict(state, t=shifted(st, t), row=shifted(srow, row), prim=shifted(sprim, prim),
+                    facing=shifted(sface, facing))
+
+    def done(self, state):
+        return jnp.zeros(state["t"].shape[:-1], bool)
+
+
+def _all_hits_impl(accel, rays: Rays, max_hits: int, kernel: str, pool_size: int) -> Hits:
+    table = _ray_table(accel, rays)
+    dtype = table.dtype
+    acc = KNearestAccumulator(max_hits, accel.triangles, _coordinate_scale(accel, dtype))
+    state = _trace(accel, table, acc, kernel, pool_size)
+    t_found, row = state["t"], state["row"]
+    n, k = row.shape
+    hit = row >= 0
+    safe = jnp.where(hit, row, 0)
+    coords = accel.triangles.coords.astype(dtype)[safe.reshape(-1)]
+    origins = jnp.repeat(rays.origins.astype(dtype), k, axis=0)
+    directions = jnp.repeat(rays.directions.astype(dtype), k, axis=0)
+    t, u, v = _smooth_hit(coords, origins, directions, hit.reshape(-1), t_found.reshape(-1))
+    t, u, v = (x.reshape(n, k) for x in (t, u, v))
+    prim = jnp.where(hit, state["prim"], -1)
+    # The smooth re-evaluation may swap neighbours closer than rounding: sort again.
+    order = jnp.argsort(jax.lax.stop_gradient(t), axis=-1, stable=True)
+    take = functools.partial(jnp.take_along_axis, indices=order, axis=-1)
+    return Hits(t=take(t), prim=take(prim), u=take(u), v=take(v))
+
+
+_all_hits = jax.jit(_all_hits_impl, static_argnames=("max_hits", "kernel", "pool_size"))
+
+
+def _check_max_hits(max_hits: Any) -> int:
+    if isinstance(max_hits, bool) or not isinstance(max_hits, (int, np.integer)) or max_hits < 1:
+        raise ValueError(f"max_hits must be a positive integer, got {max_hits!r}")
+    return int(max_hits)
+
+
+def _empty_hits(dtype, k: int) -> Hits:
+    return Hits(t=jnp.full((0, k), jnp.inf, dtype), prim=jnp.full((0, k), -1, jnp.int32),
+                u=jnp.zeros((0, k), dtype), v=jnp.zeros((0, k), dtype))
+
+
+def all_hits(accel: Any, rays: Rays, max_hits: int = 8, kernel: str = "watertight", *,
+             pool_size: int = DEFAULT_POOL_SIZE) -> Hits:
+    """The ``max_hits`` nearest surface crossings of each ray in ``[tmin, tmax]``.
+
+    Args:
+      accel: an accelerator (:class:`jaxcast.BVH`, :class:`jaxcast.BruteForce`, ...).
+      rays: :class:`jaxcast.Rays` with ``N`` rays.
+      max_hits: slots per ray (static; the state and output grow with it).
+      kernel: ``"watertight"`` (default) or ``"moller"``.
+      pool_size: lanes traced at once (static).
+
+    Returns:
+      :class:`Hits` with ``(N, max_hits)`` fields, nearest first; unused slots hold
+      ``t = inf, prim = -1, u = v = 0``. ``hits.hit.sum(-1)`` counts crossings (see
+      :func:`count_hits`); a ray with all slots used may have more beyond the last.
+
+    Each crossing is reported once: where a ray passes through a shared edge or vertex,
+    the faces there that face the same way along the ray and agree on ``t`` within a
+    tolerance relative to the coordinate scale are one crossing, reported as the face
+    with the smallest index (the rule is spelled out in :class:`KNearestAccumulator`).
+    Faces facing opposite ways are never merged, so a ray grazing a silhouette edge or a
+    corner yields an entry and an exit at the same ``t``, and two bodies touching face to
+    face keep both walls. Limitation: two distinct same-facing sheets closer than the
+    tolerance (about ``32 eps`` times the coordinate scale) count once; where the
+    neighbours of an edge are nearly parallel to the ray their ``t`` may differ by more
+    than the tolerance and the crossing may then appear twice.
+
+    Differentiable like :func:`closest_hit` (per slot). A NaN ray inside ``jit`` has no
+    hits.
+    """
+    _check(accel, rays, kernel, pool_size)
+    max_hits = _check_max_hits(max_hits)
+    if rays.count == 0:
+        return _empty_hits(jnp.result_type(rays.dtype, accel.triangles.coords.dtype), max_hits)
+    return _all_hits(accel, rays, max_hits=max_hits, kernel=kernel, pool_size=int(pool_size))
+
+
+def count_hits(accel: Any, rays: Rays, max_hits: int = 32, kernel: str = "watertight", *,
+               pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
+    """``(N,)`` int32: distinct surface crossings per ray in ``[tmin, tmax]``, counted
+    as in :func:`all_hits` and saturating at ``max_hits`` (a count equal to
+    ``max_hits`` means "at least that many")."""
+    return jnp.sum(all_hits(accel, rays, max_hits, kernel, pool_size=pool_size).hit, axis=-1,
+                   dtype=jnp.int32)
+
+
+def _contains_votes(accel, points: jax.Array, max_hits: int, kernel: str, pool_size: int):
+    """``(inside, undecided)``, both ``(N,)`` bool; see :func:`contains`."""
+    dtype = jnp.result_type(points.dtype, accel.triangles.coords.dtype)
+    points = jax.lax.stop_gradient(points).astype(dtype)
+    n = points.shape[0]
+    r = CONTAINS_DIRECTIONS.shape[0]
+    dirs = jnp.asarray(CONTAINS_DIRECTIONS / np.linalg.norm(CONTAINS_DIRECTIONS, axis=1,
+                                                            keepdims=True), dtype)
+    eps = float(np.finfo(dtype).eps)
+    scale = _coordinate_scale(accel, dtype) + jnp.max(jnp.abs(points))
+    on_tol = DEDUP_ULPS * eps * scale
+    origins = jnp.tile(points, (r, 1))  # ray j of point i is row j * n + i
+    directions = jnp.repeat(dirs, n, axis=0)
+    # tmin < 0 so that a point on the surface sees that surface at |t| <= on_tol,
+    # whatever the sign its rounding gives t.
+    rays = make_rays(origins, directions, tmin=-on_tol)
+    hits = _all_hits_impl(accel, rays, max_hits, kernel, pool_size)
+    t = hits.t.reshape(r, n, max_hits)
+    found = hits.hit.reshape(r, n, max_hits)
+    on_surface = jnp.any(found & (jnp.abs(t) <= on_tol), axis=(0, 2))
+    crossings = jnp.sum(found & (t > on_tol), axis=-1)
+    saturated = jnp.sum(found, axis=-1) >= max_hits
+    odd = (crossings % 2 == 1) & ~saturated
+    even = (crossings % 2 == 0) & ~saturated
+    votes_in, votes_out = jnp.sum(odd, axis=0), jnp.sum(even, axis=0)
+    inside = on_surface | (votes_in > votes_out)
+    undecided = ~on_surface & (votes_in == votes_out)
+    return inside, undecided
+
+
+_contains_votes_jit = jax.jit(_contains_votes, static_argnames=("max_hits", "kernel", "pool_size"))
+
+
+def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
+             pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
+    """``(N,)`` bool: each of ``points`` ``(N, 3)`` lies inside the closed mesh.
+
+    Method: from each point, three rays in fixed, well-separated directions
+    (:data:`CONTAINS_DIRECTIONS`) count their distinct crossings with
+    :func:`all_hits` (an edge or vertex crossed counts once; a grazed silhouette edge
+    counts twice). Each ray votes inside on an odd count; the majority decides. One
+    ray through special geometry, or meeting a defect such as a small hole, is outvoted.
+    A cavity (an inner shell, e.g. from a boolean difference) is outside: its walls
+    add two crossings.
+
+    Points on the surface, i.e. within ``32 eps`` times the coordinate scale (largest
+    ``|coordinate|`` of the mesh and the points) of it, are inside: the solid is
+    closed. A ray that fills all ``max_hits`` slots abstains; if all three abstain the
+    point is reported outside — raise ``max_hits`` for meshes with more than ~30 layers
+    (the trimesh engine does so automatically). Meshes that are not closed give
+    unspecified answers near their holes.
+
+    ``points`` outside ``jit`` must be finite ``(N, 3)`` (``ValueError`` naming
+    ``points`` otherwise); inside ``jit`` a NaN point is outside. Not differentiable
+    (the answer is discrete).
+    """
+    if not all(hasattr(accel, m) for m in ("traversal_init", "traversal_step", "traversal_active")):
+        raise ValueError(
+            f"accel must be a jaxcast accelerator (BVH, BruteForce, ...), got {type(accel).__name__}")
+    kernels.check_kernel(kernel)
+    max_hits = _check_max_hits(max_hits)
+    if not isinstance(pool_size, (int, np.integer)) or pool_size < 1:
+        raise ValueError(f"pool_size must be a positive integer, got {pool_size!r}")
+    points = _as_points("points", points)
+    if points.shape[0] == 0:
+        return jnp.zeros((0,), bool)
+    if not isinstance(points, jax.core.Tracer):
+        points = jnp.asarray(points, jnp.result_type(_float_dtype(points), accel.triangles.coords.dtype))
+    return _contains_votes_jit(accel, points, max_hits=max_hits, kernel=kernel,
+                               pool_size=int(pool_size))[0]
+

@@ -82,7 +82,11 @@ def per_ray_distances(origins, directions, index_ray, locations, n, merge=None):
     return out
 
 
-@pytest.mark.parametrize("name", list(MESHES))
+# The second repo mesh adds compiles but no new kind of case: slow only.
+MESH_PARAMS = [pytest.param(n, marks=pytest.mark.slow) if n == "rocker-arm" else n for n in MESHES]
+
+
+@pytest.mark.parametrize("name", MESH_PARAMS)
 def test_first_hit_matches_trimesh_engines(engines, name):
     mesh, ours, numpy_engine, embree_engine = engines[name]
     origins, directions = random_rays(mesh, 96, seed=1)
@@ -105,7 +109,7 @@ def test_first_hit_matches_trimesh_engines(engines, name):
     np.testing.assert_array_equal(ours.intersects_any(origins, directions), first >= 0)
 
 
-@pytest.mark.parametrize("name", list(MESHES))
+@pytest.mark.parametrize("name", MESH_PARAMS)
 def test_multiple_hits_match_trimesh_engines(engines, name):
     mesh, ours, numpy_engine, embree_engine = engines[name]
     n = 96
@@ -135,7 +139,7 @@ def test_multiple_hits_match_trimesh_engines(engines, name):
 
 
 def test_locations_lie_on_their_rays(engines):
-    mesh, ours, _, _ = engines["rocker-arm"]
+    mesh, ours, _, _ = engines["fandisk"]
     origins, directions = random_rays(mesh, 96, seed=3)
     loc, ray, tri = ours.intersects_location(origins, directions)
     assert ray.size > 50

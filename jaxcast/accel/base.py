@@ -9,6 +9,10 @@ lanes (one ray per lane):
   loop iteration. Candidate triangles go through :func:`test_triangles`, which runs the
   kernel and hands the hits to the query's accumulator ``acc``.
 * ``traversal_active(state) -> (P,) bool``: lanes with work left.
+* ``traversal_restart(state, mask, lanes) -> state``: lanes in ``mask`` start over
+  with new rays ``lanes`` (the lane pool refills finished lanes). Accelerators that keep
+  big per-lane buffers (a stack) reset only their counters here, so the buffers are
+  never copied.
 
 The accumulator decides what a query keeps (closest hit, any hit, k nearest) and tells
 traversal how far a ray still needs to look (``acc.limit``); traversal never needs to
@@ -26,7 +30,17 @@ import jax.numpy as jnp
 from .. import kernels
 from ..geometry import TriangleTable
 
-__all__ = ["Accumulator", "BuildInfo", "test_triangles", "gather_rows"]
+__all__ = ["Accumulator", "BuildInfo", "test_triangles", "gather_rows", "select_lanes"]
+
+
+def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Per-lane ``where(mask, new, old)`` over matching pytrees of ``(P, ...)`` arrays."""
+
+    def pick(a, b):
+        m = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim))
+        return jnp.where(m, a, b)
+
+    return jax.tree_util.tree_map(pick, new, old)
 
 
 class Accumulator(Protocol):
@@ -65,6 +79,9 @@ def test_triangles(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Array
     if limit is not None:
         t_limit = jnp.minimum(t_limit, limit)
     hit, t = kernels.intersect(kernel, lanes, tri, t_limit)
+    # Materialize the kernel's answer once: XLA would otherwise fuse a copy of the
+    # whole kernel into each consumer (every accumulator field recomputes it).
+    hit, t = jax.lax.optimization_barrier((hit, t))
     return acc.update(acc_state, valid & hit, t, row)
 
 

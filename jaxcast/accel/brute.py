@@ -72,6 +72,9 @@ class BruteForce:
     def traversal_active(self, st: dict) -> jax.Array:
         return st["row"] < self.triangles.size
 
+    def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
+        return dict(row=jnp.where(mask, 0, st["row"]))
+
     def traversal_step(self, st, lanes, acc, acc_state, kernel):
         row = st["row"]
         n = self.triangles.size

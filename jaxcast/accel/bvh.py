@@ -407,6 +407,13 @@ class BVH:
     def traversal_active(self, st: dict) -> jax.Array:
         return (st["node"] != _EMPTY) | (st["row"] < st["row_end"])
 
+    def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
+        # The stack needs no reset (sp = 0 empties it), so its buffer is never copied.
+        zero = jnp.zeros_like(st["sp"])
+        return dict(node=jnp.where(mask, 0, st["node"]), stack=st["stack"],
+                    sp=jnp.where(mask, zero, st["sp"]), row=jnp.where(mask, zero, st["row"]),
+                    row_end=jnp.where(mask, zero, st["row_end"]))
+
     def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
         """One iteration: test one triangle of the current leaf (if any) and, at the same
         time, advance through the tree (expand an internal node, or queue a leaf).
@@ -432,6 +439,8 @@ class BVH:
         limit = acc.limit(acc_state, lanes)
         hit0, near0 = kernels.ray_box(lanes, *(b[..., k] for k in range(6)), limit)
         hit1, near1 = kernels.ray_box(lanes, *(b[..., k] for k in range(6, 12)), limit)
+        # Computed once and stored: otherwise each consumer fusion recomputes both tests.
+        hit0, hit1, near0, near1 = jax.lax.optimization_barrier((hit0, hit1, near0, near1))
         first_is_1 = hit1 & (~hit0 | (near1 < near0))
         first = jnp.where(first_is_1, kids[..., 1], kids[..., 0])
         second = jnp.where(first_is_1, kids[..., 0], kids[..., 1])

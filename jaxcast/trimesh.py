@@ -1,0 +1,346 @@
+"""A drop-in ray engine for trimesh, backed by jaxcast's BVH::
+
+    import trimesh
+    from jaxcast.trimesh import RayMeshIntersector
+
+    mesh = trimesh.load("bunny.obj")
+    mesh.ray = RayMeshIntersector(mesh)
+    index_tri = mesh.ray.intersects_first(origins, directions)
+    inside = mesh.contains(points)          # trimesh routes this to mesh.ray
+
+Same constructor, methods, arguments, defaults and return types as trimesh's
+``trimesh.ray.ray_pyembree.RayMeshIntersector`` (and, where they agree, its
+``ray_triangle`` engine). Where the two engines differ this one does the following:
+
+* **Shared edges and vertices.** ``ray_triangle`` reports every face a ray touches at an
+  edge or vertex (two or more hits for one crossing; ``return_locations=True`` then
+  drops exact duplicate points only). ``ray_pyembree`` reports one, by stepping the ray
+  past each hit by ``1e-6 * mesh.scale`` — which also skips any genuine surface closer
+  than that. We follow ``ray_pyembree``'s one-hit-per-crossing (it is what counting
+  and parity need) without its skipping: crossings are deduplicated by the rule of
+  :func:`jaxcast.all_hits` (same facing, same ``t`` up to rounding), so two walls that
+  touch face to face are both reported, and a ray grazing a silhouette edge reports its
+  entry and exit.
+* **Order.** ``ray_triangle`` groups hits by ray in R-tree order; ``ray_pyembree``
+  lists all first hits, then all second hits, ... Here hits are grouped by ray
+  (ascending ray index) and nearest first within a ray.
+* **Empty results.** ``locations`` is always ``(h, 3)`` float64 (``ray_triangle``
+  returns shape ``(0,)`` when nothing is hit).
+* **Behind the origin.** ``ray_triangle`` accepts hits up to ``1e-6`` behind the origin;
+  ``ray_pyembree`` and this engine only ``t >= 0``.
+* **Precision.** Rays are traced in float32 (float64 with ``jax_enable_x64`` and
+  float64 data); hit locations are recomputed in float64 on the hit face's plane, as
+  both trimesh engines do, so they lie on their rays to float64 rounding.
+* **contains_points.** Points on the surface count as inside; see
+  :func:`jaxcast.contains` for the method (three rays per point and a vote, robust where
+  one ray meets an edge or vertex).
+
+Rays with a zero direction hit nothing (as with both trimesh engines); NaN or inf in
+origins, directions or points, and mismatched shapes, raise ``ValueError`` naming the
+argument.
+
+The BVH is built on first use and cached on the intersector; the cache is keyed on the
+mesh's content hash (``mesh.__hash__``, as trimesh's own engines do), so editing the
+mesh's vertices or faces rebuilds it. Rays are traced in chunks of at most
+:data:`CHUNK` and padded to one of :data:`BUCKETS` sizes, so calls with different ray
+counts reuse a handful of compiled programs and memory stays bounded.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+from trimesh import caching
+
+from . import query
+from .accel import BVH
+from .geometry import Mesh, float_dtype
+from .rays import make_rays
+
+__all__ = ["RayMeshIntersector", "BUCKETS", "CHUNK"]
+
+#: Padded ray counts; a call traces ``ceil(n / CHUNK)`` chunks, each padded to the
+#: smallest bucket that holds it.
+BUCKETS = (256, 1024, 4096, 16384, 65536)
+CHUNK = BUCKETS[-1]
+#: Slots per ray tried in turn by ``intersects_id(multiple_hits=True)``: rays that fill
+#: one size are traced again with the next, up to ``max_hits``.
+HIT_BUCKETS = (8, 32, 128)
+#: Slots per containment ray, first try and retry for points left undecided.
+CONTAINS_HITS = (32, 256)
+# With scale_to_box the mesh is mapped into [1, 2]^3: float32 spacing is uniform there,
+# and no coordinate is near zero, where box bounds widened by one ulp would be denormal
+# and flushed to zero on CPU (a ray with zero direction components lying in such a box
+# face would then compute 0 * inf and miss).
+_BOX_OFFSET = 1.5
+
+
+def _as_rays_array(name: str, x: Any) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} must be finite: {int((~np.isfinite(a).all(axis=1)).sum())} rows hold NaN or inf")
+    return a
+
+
+def _bucket(m: int) -> int:
+    for b in BUCKETS:
+        if m <= b:
+            return b
+    return CHUNK
+
+
+class RayMeshIntersector:
+    """Ray queries on a ``trimesh.Trimesh`` with jaxcast (see the module docstring).
+
+    Args:
+      mesh: the ``trimesh.Trimesh`` to query (kept by reference, like trimesh's engines).
+      scale_to_box: map the mesh into a unit box before building (rays are mapped the
+        same way): keeps float32 tracing accurate for very large, very small or
+        far-from-origin meshes. Results are in the mesh's own coordinates either way.
+    """
+
+    def __init__(self, mesh: Any, scale_to_box: bool = True):
+        if not hasattr(mesh, "vertices") or not hasattr(mesh, "faces"):
+            raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
+        self.mesh = mesh
+        self._scale_to_box = bool(scale_to_box)
+        self._cache = caching.Cache(id_function=self.mesh.__hash__)
+
+    # --- cached acceleration structure ---------------------------------------------
+    @caching.cache_decorator
+    def _accel(self) -> dict:
+        """The BVH and the affine map ``x -> (x - center) * scale + offset`` into it."""
+        vertices = np.asarray(self.mesh.vertices, dtype=np.float64)
+        faces = np.asarray(self.mesh.faces)
+        if self._scale_to_box:
+            lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+            extent = float((hi - lo).max())
+            center, scale, offset = (lo + hi) / 2, (1.0 / extent if extent > 0 else 1.0), _BOX_OFFSET
+        else:
+            center, scale, offset = np.zeros(3), 1.0, 0.0
+        mapped = (vertices - center) * scale + offset
+        # Keep float64 only when JAX computes in float64 anyway.
+        dtype = float_dtype(mapped)
+        bvh = BVH.build(Mesh(mapped.astype(dtype), faces))
+        lo, hi = mapped.min(axis=0), mapped.max(axis=0)
+        return dict(bvh=bvh, center=center, scale=scale, offset=offset, dtype=dtype,
+                    pad_point=np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2,
+                                        hi[2] + (hi[2] - lo[2]) + 1.0 + abs(hi[2])]))
+
+    def _map_points(self, points: np.ndarray) -> np.ndarray:
+        a = self._accel
+        return (points - a["center"]) * a["scale"] + a["offset"]
+
+    def _prepare(self, ray_origins: Any, ray_directions: Any):
+        origins = _as_rays_array("ray_origins", ray_origins)
+        directions = _as_rays_array("ray_directions", ray_directions)
+        if origins.shape != directions.shape:
+            raise ValueError(
+                f"ray_origins and ray_directions must have the same shape, got {origins.shape} "
+                f"and {directions.shape}")
+        length = np.linalg.norm(directions, axis=1)
+        valid = length > 0
+        unit = directions / np.where(valid, length, 1.0)[:, None]
+        return origins, unit, valid
+
+    def _trace(self, fn, origins: np.ndarray, unit: np.ndarray, valid: np.ndarray) -> list:
+        """``fn(bvh, rays)`` over chunks of mapped rays; returns NumPy outputs per ray.
+
+        ``fn`` returns an array or tuple of arrays with leading axis = rays. Invalid rays
+        (zero direction) and padding get an empty interval, so they finish at once.
+        """
+        a = self._accel
+        n = origins.shape[0]
+        mapped = self._map_points(origins)
+        pieces = []
+        for start in range(0, n, CHUNK):
+            m = min(CHUNK, n - start)
+            size = _bucket(m)
+            o = np.tile(a["pad_point"], (size, 1))
+            d = np.tile([0.0, 0.0, 1.0], (size, 1))
+            live = np.zeros(size, bool)
+            o[:m], d[:m], live[:m] = mapped[start:start + m], unit[start:start + m], valid[start:start + m]
+            d[~live] = (0.0, 0.0, 1.0)
+            rays = make_rays(jnp.asarray(o, a["dtype"]), jnp.asarray(d, a["dtype"]),
+                             tmin=jnp.asarray(np.where(live, 0.0, 1.0), a["dtype"]),
+                             tmax=jnp.asarray(np.where(live, np.inf, 0.0), a["dtype"]))
+            out = fn(a["bvh"], rays)
+            out = out if isinstance(out, tuple) else (out,)
+            pieces.append(tuple(np.asarray(x)[:m] for x in out))
+        if not pieces:
+            return []
+        return [np.concatenate(parts) for parts in zip(*pieces)]
+
+    def _locations(self, origins, unit, index_ray, index_tri, t_mapped) -> np.ndarray:
+        """Hit points in float64 on each hit face's plane, on the ray; where the ray is
+        nearly parallel to the plane, ``origin + t * direction`` with jaxcast's ``t``."""
+        if index_ray.size == 0:
+            return np.zeros((0, 3), np.float64)
+        o, d = origins[index_ray], unit[index_ray]
+        normals = np.asarray(self.mesh.face_normals, np.float64)[index_tri]
+        p0 = np.asarray(self.mesh.vertices, np.float64)[np.asarray(self.mesh.faces)[index_tri, 0]]
+        denom = np.einsum("ij,ij->i", d, normals)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_plane = np.einsum("ij,ij->i", p0 - o, normals) / denom
+        t_fallback = t_mapped / self._accel["scale"]
+        ok = np.isfinite(t_plane) & (np.abs(denom) > 1e-9)
+        t = np.where(ok, t_plane, t_fallback)
+        return o + t[:, None] * d
+
+    # --- trimesh's API ---------------------------------------------------------------
+    def intersects_id(self, ray_origins: Any, ray_directions: Any, multiple_hits: bool = True,
+                      max_hits: int = 100, return_locations: bool = False):
+        """Faces hit by each ray, optionally every hit along it.
+
+        Args:
+          ray_origins, ray_directions: ``(n, 3)`` float (any non-zero length).
+          multiple_hits: every crossing along each ray (up to ``max_hits``), or only the
+            nearest.
+          max_hits: most hits per ray.
+          return_locations: also return the hit points.
+
+        Returns:
+          ``index_tri (h,) int64`` (faces of ``mesh.faces``), ``index_ray (h,) int64``
+          and, with ``return_locations``, ``locations (h, 3) float64``. Grouped by ray
+          in ascending order, nearest first; one entry per surface crossing.
+        """
+        origins, unit, valid = self._prepare(ray_origins, ray_directions)
+        if isinstance(max_hits, bool) or not isinstance(max_hits, (int, np.integer)) or max_hits < 1:
+            raise ValueError(f"max_hits must be a positive integer, got {max_hits!r}")
+        n = origins.shape[0]
+        empty_i = np.zeros(0, np.int64)
+        if n == 0:
+            return (empty_i, empty_i, np.zeros((0, 3))) if return_locations else (empty_i, empty_i)
+        if not multiple_hits:
+            t, prim = self._trace(lambda b, r: _closest(b, r), origins, unit, valid)
+            index_ray = np.flatnonzero(prim >= 0).astype(np.int64)
+            index_tri = prim[index_ray].astype(np.int64)
+            t_hit = t[index_ray]
+        else:
+            t_all, prim_all = self._multi_hits(origins, unit, valid, int(max_hits))
+            index_ray, slot = np.nonzero(prim_all >= 0)
+            index_ray = index_ray.astype(np.int64)
+            index_tri = prim_all[index_ray, slot].astype(np.int64)
+            t_hit = t_all[index_ray, slot]
+        if return_locations:
+            return index_tri, index_ray, self._locations(origins, unit, index_ray, index_tri, t_hit)
+        return index_tri, index_ray
+
+    def _multi_hits(self, origins, unit, valid, max_hits: int):
+        """``(t, prim)`` of shape ``(n, max_hits)``; rays that fill a hit bucket are traced
+        again with the next one."""
+        n = origins.shape[0]
+        sizes = [k for k in HIT_BUCKETS if k < max_hits] + [max_hits]
+        sizes = sorted(set(min(k, max_hits) for k in sizes))
+        # First try with the smallest bucket even when max_hits is small, so that common
+        # max_hits values share one compiled program; cut to max_hits afterwards.
+        first = HIT_BUCKETS[0] if max_hits <= HIT_BUCKETS[0] else sizes[0]
+        plan = [first] + [k for k in sizes if k > first]
+        t_out = np.full((n, max_hits), np.inf)
+        prim_out = np.full((n, max_hits), -1, np.int64)
+        todo = np.arange(n)
+        for k in plan:
+            t, prim = self._trace(lambda b, r, k=k: _multi(b, r, k), origins[todo], unit[todo], valid[todo])
+            keep = min(k, max_hits)
+            t_out[todo, :keep] = t[:, :keep]
+            prim_out[todo, :keep] = prim[:, :keep]
+            full = (prim[:, -1] >= 0) & (k < max_hits)
+            todo = todo[full]
+            if todo.size == 0:
+                break
+        return t_out, prim_out
+
+    def intersects_location(self, ray_origins: Any, ray_directions: Any, multiple_hits: bool = True):
+        """``(locations (h, 3) float64, index_ray (h,) int64, index_tri (h,) int64)``;
+        see :meth:`intersects_id`."""
+        index_tri, index_ray, locations = self.intersects_id(
+            ray_origins=ray_origins, ray_directions=ray_directions, multiple_hits=multiple_hits,
+            return_locations=True)
+        return locations, index_ray, index_tri
+
+    def intersects_first(self, ray_origins: Any, ray_directions: Any) -> np.ndarray:
+        """``(n,) int64``: the face each ray hits first, ``-1`` for a miss."""
+        origins, unit, valid = self._prepare(ray_origins, ray_directions)
+        if origins.shape[0] == 0:
+            return np.zeros(0, np.int64)
+        _, prim = self._trace(lambda b, r: _closest(b, r), origins, unit, valid)
+        return prim.astype(np.int64)
+
+    def intersects_any(self, ray_origins: Any, ray_directions: Any) -> np.ndarray:
+        """``(n,) bool``: the ray hits the mesh (traversal stops at the first hit)."""
+        origins, unit, valid = self._prepare(ray_origins, ray_directions)
+        if origins.shape[0] == 0:
+            return np.zeros(0, bool)
+        (hit,) = self._trace(lambda b, r: query.any_hit(b, r), origins, unit, valid)
+        return hit.astype(bool)
+
+    def contains_points(self, points: Any) -> np.ndarray:
+        """``(n,) bool``: each point lies inside the (closed) mesh.
+
+        Points on the surface count as inside. Method: :func:`jaxcast.contains` (three
+        rays per point, parity of distinct crossings, majority vote); points it leaves
+        undecided (every ray filled its hit slots) are retried with more slots.
+        """
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError("points must be finite")
+        result = np.zeros(points.shape[0], bool)
+        if points.shape[0] == 0:
+            return result
+        bounds = np.asarray(self.mesh.bounds, np.float64)
+        margin = 1e-6 * max(float(np.abs(bounds).max()), 1e-300)
+        near = np.flatnonzero(np.all((points >= bounds[0] - margin) & (points <= bounds[1] + margin), axis=1))
+        todo = near
+        for k in CONTAINS_HITS:
+            if todo.size == 0:
+                break
+            inside, undecided = self._trace_points(points[todo], k)
+            result[todo] = inside
+            todo = todo[undecided]
+        return result
+
+    def _trace_points(self, points: np.ndarray, max_hits: int):
+        a = self._accel
+        mapped = self._map_points(points)
+        inside, undecided = [], []
+        for start in range(0, mapped.shape[0], CHUNK):
+            m = min(CHUNK, mapped.shape[0] - start)
+            p = np.tile(a["pad_point"], (_bucket(m), 1))
+            p[:m] = mapped[start:start + m]
+            i, u = query._contains_votes_jit(a["bvh"], jnp.asarray(p, a["dtype"]), max_hits=max_hits,
+                                             kernel="watertight", pool_size=query.DEFAULT_POOL_SIZE)
+            inside.append(np.asarray(i)[:m])
+            undecided.append(np.asarray(u)[:m])
+        return np.concatenate(inside), np.concatenate(undecided)
+
+    # --- copying and pickling, as trimesh's embree engine ---------------------------
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state.pop("_cache", None)  # the BVH is rebuilt on demand
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._cache = caching.Cache(id_function=self.mesh.__hash__)
+
+    def __copy__(self, *args):
+        return RayMeshIntersector(self.mesh, scale_to_box=self._scale_to_box)
+
+    def __deepcopy__(self, *args):
+        return self.__copy__()
+
+
+def _closest(bvh, rays):
+    hits = query.closest_hit(bvh, rays)
+    return hits.t, hits.prim
+
+
+def _multi(bvh, rays, k: int):
+    hits = query.all_hits(bvh, rays, max_hits=k)
+    return hits.t, hits.prim
