@@ -145,7 +145,30 @@ def _edge(p, q, r, s):
     return (p * q - r * s) - (r * s - p * q)
 
 
-def _watertight(r: RayLanes, tri, t_limit):
+def _moller(r: RayLanes, coords: jax.Array, row: jax.Array, t_limit):
+    rows = coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+    v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = (rows[..., k] for k in range(9))
+    e1x, e1y, e1z = v1x - v0x, v1y - v0y, v1z - v0z
+    e2x, e2y, e2z = v2x - v0x, v2y - v0y, v2z - v0z
+    px = r.dy * e2z - r.dz * e2y
+    py = r.dz * e2x - r.dx * e2z
+    pz = r.dx * e2y - r.dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    inv = 1 / det
+    sx, sy, sz = r.ox - v0x, r.oy - v0y, r.oz - v0z
+    u = (sx * px + sy * py + sz * pz) * inv
+    qx = sy * e1z - sz * e1y
+    qy = sz * e1x - sx * e1z
+    qz = sx * e1y - sy * e1x
+    v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= r.tmin) & (t <= t_limit)
+    return hit, t
+
+
+def _watertight(r: RayLanes, coords: jax.Array, row: jax.Array, t_limit):
+    rows = coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+    tri = tuple(rows[..., k] for k in range(9))
     v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = tri
     # Vertices relative to the origin, then permuted so the ray runs along +z.
     a = (v0x - r.ox, v0y - r.oy, v0z - r.oz)
@@ -174,42 +197,24 @@ def _watertight(r: RayLanes, tri, t_limit):
     return hit, t
 
 
-def _moller(r: RayLanes, tri, t_limit):
-    v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = tri
-    e1x, e1y, e1z = v1x - v0x, v1y - v0y, v1z - v0z
-    e2x, e2y, e2z = v2x - v0x, v2y - v0y, v2z - v0z
-    px = r.dy * e2z - r.dz * e2y
-    py = r.dz * e2x - r.dx * e2z
-    pz = r.dx * e2y - r.dy * e2x
-    det = e1x * px + e1y * py + e1z * pz
-    inv = 1 / det
-    sx, sy, sz = r.ox - v0x, r.oy - v0y, r.oz - v0z
-    u = (sx * px + sy * py + sz * pz) * inv
-    qx = sy * e1z - sz * e1y
-    qy = sz * e1x - sx * e1z
-    qz = sx * e1y - sy * e1x
-    v = (r.dx * qx + r.dy * qy + r.dz * qz) * inv
-    t = (e2x * qx + e2y * qy + e2z * qz) * inv
-    hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= r.tmin) & (t <= t_limit)
-    return hit, t
-
 
 _KERNEL_FNS: dict[str, Callable] = {"watertight": _watertight, "moller": _moller}
 
 
-def intersect(kernel: str, r: RayLanes, tri, t_limit: jax.Array):
-    """Test each lane's ray against one triangle per lane.
+def intersect(kernel: str, r: RayLanes, coords: jax.Array, row: jax.Array, t_limit: jax.Array):
+    """Test each lane's ray against triangle ``row`` of ``coords``.
 
     Args:
       kernel: ``"watertight"`` or ``"moller"`` (static).
       r: the lanes' rays.
-      tri: nine arrays ``v0x, v0y, v0z, v1x, ..., v2z`` of the lanes' shape.
+      coords: ``(F, 9)`` triangle rows ``v0x v0y v0z v1x ... v2z``.
+      row: per-lane row index, in range everywhere.
       t_limit: accept only ``t <= t_limit`` (and ``t >= r.tmin``).
 
     Returns:
       ``(hit, t)``; ``t`` is meaningless where ``hit`` is False.
     """
-    return _KERNEL_FNS[kernel](r, tri, t_limit)
+    return _KERNEL_FNS[kernel](r, coords, row, t_limit)
 
 
 def widen_boxes(lo, hi, xp=jnp):

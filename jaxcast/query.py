@@ -124,49 +124,43 @@ def _trace(accel, table: jax.Array, acc, kernel: str, pool_size: int):
 
     A fixed pool of lanes is refilled as rays finish ("persistent" traversal, Aila and
     Laine 2009): a lane whose ray is done takes the next ray from the queue, so one
-    slow ray does not hold up a whole batch. Refilling costs about one step, so it runs
-    only once an eighth of the pool has finished (or the queue is empty). Returns the
-    accumulator state with leading axis N.
+    slow ray does not hold up a whole batch. Returns the accumulator state with leading
+    axis N.
     """
     accel = jax.lax.stop_gradient(accel)
     n = table.shape[0]
     p = int(min(pool_size, n))
-    threshold = max(1, p // 8)
     ids = jnp.arange(p, dtype=jnp.int32)
     lanes = _lanes_for(table, ids)
     state = accel.traversal_init(lanes)
     acc_state = acc.init(lanes)
     out = jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), acc_state)
 
-    def refill(ids, nxt, lanes, acc_state, out, finished):
+    def cond(carry):
+        return jnp.any(carry[0] < n)
+
+    def body(carry):
+        ids, nxt, state, acc_state, out = carry
+        # Lanes that finished last iteration write their answers and take the next
+        # rays in the queue. Deciding this from the carried state (not from this
+        # iteration's fresh results) keeps the expensive tests single-use, so XLA does
+        # not fuse copies of them into the refill. Refilling every iteration is cheaper
+        # than deciding when to: a lax.cond around it cost more than the refill.
+        finished = (ids < n) & ~(accel.traversal_active(state) & ~acc.done(acc_state))
         out = jax.tree_util.tree_map(
             lambda o, x: o.at[jnp.where(finished, ids, n)].set(x, mode="drop"), out, acc_state)
         rank = jnp.cumsum(finished.astype(jnp.int32)) - 1
         ids = jnp.where(finished, jnp.minimum(nxt + rank, n), ids)
         nxt = jnp.minimum(nxt + jnp.sum(finished, dtype=jnp.int32), n)
-        lanes = select_lanes(finished, _lanes_for(table, ids), lanes)
-        return ids, nxt, lanes, out, finished
-
-    def keep(ids, nxt, lanes, acc_state, out, finished):
-        return ids, nxt, lanes, out, jnp.zeros_like(finished)
-
-    def cond(carry):
-        return jnp.any(carry[0] < n)
-
-    def body(carry):
-        ids, nxt, lanes, state, acc_state, out = carry
+        # The lanes' ray constants are recomputed from the ray table every iteration:
+        # cheaper than carrying (and copying) them through the loop.
+        lanes = _lanes_for(table, ids)
+        state = accel.traversal_restart(state, finished, lanes)
+        acc_state = select_lanes(finished, acc.init(lanes), acc_state)
         state, acc_state = accel.traversal_step(state, lanes, acc, acc_state, kernel)
-        finished = (ids < n) & ~(accel.traversal_active(state) & ~acc.done(acc_state))
-        count = jnp.sum(finished, dtype=jnp.int32)
-        go = (count >= threshold) | ((nxt >= n) & (count > 0))
-        # Only small per-lane arrays pass through the cond: its outputs are copied.
-        ids, nxt, lanes, out, restarted = jax.lax.cond(
-            go, refill, keep, ids, nxt, lanes, acc_state, out, finished)
-        state = accel.traversal_restart(state, restarted, lanes)
-        acc_state = select_lanes(restarted, acc.init(lanes), acc_state)
-        return ids, nxt, lanes, state, acc_state, out
+        return ids, nxt, state, acc_state, out
 
-    carry = (ids, jnp.int32(p), lanes, state, acc_state, out)
+    carry = (ids, jnp.int32(p), state, acc_state, out)
     return jax.lax.while_loop(cond, body, carry)[-1]
 
 

@@ -30,7 +30,8 @@ import jax.numpy as jnp
 from .. import kernels
 from ..geometry import TriangleTable
 
-__all__ = ["Accumulator", "BuildInfo", "test_triangles", "gather_rows", "select_lanes"]
+__all__ = ["Accumulator", "BuildInfo", "test_triangles", "triangle_distance", "gather_rows",
+           "select_lanes"]
 
 
 def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -63,26 +64,35 @@ def gather_rows(table: jax.Array, index: jax.Array) -> jax.Array:
     return table.at[index.astype(jnp.uint32)].get(mode="promise_in_bounds")
 
 
+def triangle_distance(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Array,
+                      valid: jax.Array, t_limit: jax.Array, kernel: str) -> jax.Array:
+    """``t`` of each lane's ray against triangle-table row ``row``; ``inf`` where it
+    misses, where ``valid`` is False, or beyond ``t_limit``.
+
+    ``row`` must be in range everywhere (clamp invalid lanes to any real row). One
+    ``inf``-coded array (rather than a mask and a distance) leaves the caller a single
+    value to store, so XLA computes the kernel once.
+    """
+    hit, t = kernels.intersect(kernel, lanes, table.coords, row, t_limit)
+    return jnp.where(valid & hit, t, jnp.inf)
+
+
 def test_triangles(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Array,
                    valid: jax.Array, acc: Accumulator, acc_state: Any, kernel: str,
                    limit: jax.Array | None = None) -> Any:
-    """Test each lane's ray against triangle-table row ``row`` where ``valid``.
+    """Test each lane's ray against triangle-table row ``row`` where ``valid``, and offer
+    the hits to the accumulator.
 
     ``row`` must be in range everywhere (clamp invalid lanes to any real row).
     ``limit`` (optional, per lane) further caps the accepted ``t``: spatial subdivisions
     pass the far end of the current cell, so a hit beyond the cell is left for the cell
     that contains it (where it will be met again) and cannot end the search early.
     """
-    coords = gather_rows(table.coords, row)
-    tri = tuple(coords[..., k] for k in range(9))
     t_limit = acc.limit(acc_state, lanes)
     if limit is not None:
         t_limit = jnp.minimum(t_limit, limit)
-    hit, t = kernels.intersect(kernel, lanes, tri, t_limit)
-    # Materialize the kernel's answer once: XLA would otherwise fuse a copy of the
-    # whole kernel into each consumer (every accumulator field recomputes it).
-    hit, t = jax.lax.optimization_barrier((hit, t))
-    return acc.update(acc_state, valid & hit, t, row)
+    t = triangle_distance(table, lanes, row, valid, t_limit, kernel)
+    return acc.update(acc_state, t < jnp.inf, t, row)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, array_bytes, gather_rows, test_triangles
+from .base import BuildInfo, array_bytes, gather_rows, triangle_distance
 
 __all__ = ["BVH"]
 
@@ -393,69 +393,95 @@ class BVH:
                 f"leaf_size={self.leaf_size}, depth={self.stack_size})")
 
     # --- traversal -----------------------------------------------------------------
+    # Per-lane state:
+    #   node      internal node index, leaf code (< 0) waiting for the triangle queue, or
+    #             _EMPTY when the lane has nothing left to visit
+    #   near      (P, 2) entry distances of node's two children (inf: missed), computed
+    #             in the previous iteration; valid when ``tested``
+    #   stack, sp far children still to visit
+    #   row, row_end  the leaf triangles still to test (rows of ``triangles``)
+    #   tri_t, tri_row  last iteration's triangle test, applied at the start of this one
+    # Results of the expensive tests (boxes, triangle) are handed to the next iteration
+    # through the loop carry. Stored there, each is computed once; used within the same
+    # iteration, XLA would fuse a copy of the test into every consumer.
     def traversal_init(self, lanes: kernels.RayLanes) -> dict:
         p = lanes.ox.shape
         zero = jnp.zeros(p, jnp.int32)
         return dict(
             node=zero,  # the root
+            near=jnp.full(p + (2,), jnp.inf, lanes.ox.dtype),
+            tested=jnp.zeros(p, bool),
             stack=jnp.zeros(p + (self.stack_size,), jnp.int32),
             sp=zero,
-            row=zero,  # next triangle row of the leaf being tested
+            row=zero,
             row_end=zero,
+            tri_t=jnp.full(p, jnp.inf, lanes.ox.dtype),
+            tri_row=zero,
         )
 
     def traversal_active(self, st: dict) -> jax.Array:
-        return (st["node"] != _EMPTY) | (st["row"] < st["row_end"])
+        return (st["node"] != _EMPTY) | (st["row"] < st["row_end"]) | (st["tri_t"] < jnp.inf)
 
     def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
         # The stack needs no reset (sp = 0 empties it), so its buffer is never copied.
         zero = jnp.zeros_like(st["sp"])
-        return dict(node=jnp.where(mask, 0, st["node"]), stack=st["stack"],
-                    sp=jnp.where(mask, zero, st["sp"]), row=jnp.where(mask, zero, st["row"]),
-                    row_end=jnp.where(mask, zero, st["row_end"]))
+        return dict(
+            st,
+            node=jnp.where(mask, 0, st["node"]),
+            tested=st["tested"] & ~mask,
+            sp=jnp.where(mask, zero, st["sp"]),
+            row=jnp.where(mask, zero, st["row"]),
+            row_end=jnp.where(mask, zero, st["row_end"]),
+            tri_t=jnp.where(mask, jnp.inf, st["tri_t"]),
+        )
 
     def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
-        """One iteration: test one triangle of the current leaf (if any) and, at the same
-        time, advance through the tree (expand an internal node, or queue a leaf).
+        """One iteration: apply the last triangle test, test the next triangle of the
+        current leaf, take one step through the tree and test the new node's children.
 
-        Interleaving keeps lanes busy: a lane walks internal nodes while it works
-        through the previous leaf's triangles. Pruning uses the nearest hit so far,
-        which is only ever farther than the final one, so it stays correct.
+        A lane walks internal nodes while it works through the previous leaf's
+        triangles, so it rarely idles. Pruning uses the nearest hit so far, which is
+        only ever farther than the final one, so it stays correct.
         """
-        node, stack, sp, row, row_end = st["node"], st["stack"], st["sp"], st["row"], st["row_end"]
+        node, stack, sp = st["node"], st["stack"], st["sp"]
+        row, row_end = st["row"], st["row_end"]
+        acc_state = acc.update(acc_state, st["tri_t"] < jnp.inf, st["tri_t"], st["tri_row"])
+        done = acc.done(acc_state)
+        limit = acc.limit(acc_state, lanes)
+
+        # Next triangle of the leaf being tested; its result is applied next iteration.
         pending = row < row_end
-        acc_state = test_triangles(self.triangles, lanes, jnp.minimum(row, self.triangles.size - 1),
-                                   pending, acc, acc_state, kernel)
+        tri_row = jnp.minimum(row, self.triangles.size - 1)
+        tri_t = triangle_distance(self.triangles, lanes, tri_row, pending, limit, kernel)
         row = row + pending.astype(jnp.int32)
         queue_free = row >= row_end
-        done = acc.done(acc_state)
 
-        is_internal = node >= 0
-        is_internal = is_internal & (node != _EMPTY)
-        is_leaf = node < 0
-        safe = jnp.where(is_internal, node, 0)
-        b = gather_rows(self.node_bounds, safe)
-        kids = gather_rows(self.node_children, safe)
-        limit = acc.limit(acc_state, lanes)
-        hit0, near0 = kernels.ray_box(lanes, *(b[..., k] for k in range(6)), limit)
-        hit1, near1 = kernels.ray_box(lanes, *(b[..., k] for k in range(6, 12)), limit)
-        # Computed once and stored: otherwise each consumer fusion recomputes both tests.
-        hit0, hit1, near0, near1 = jax.lax.optimization_barrier((hit0, hit1, near0, near1))
+        # Step through the tree with the child distances found last iteration.
+        is_internal = (node >= 0) & (node != _EMPTY)
+        decide = is_internal & st["tested"]
+        near0, near1 = st["near"][..., 0], st["near"][..., 1]
+        # Re-pruned with the latest hits (a missed child is stored as inf; limit can be inf).
+        hit0 = (near0 <= limit) & (near0 < jnp.inf)
+        hit1 = (near1 <= limit) & (near1 < jnp.inf)
+        kids = gather_rows(self.node_children, jnp.where(is_internal, node, 0))
         first_is_1 = hit1 & (~hit0 | (near1 < near0))
         first = jnp.where(first_is_1, kids[..., 1], kids[..., 0])
         second = jnp.where(first_is_1, kids[..., 0], kids[..., 1])
-        any_child = hit0 | hit1
-        push = is_internal & hit0 & hit1
-
-        load = is_leaf & queue_free
-        code = -1 - node
+        push = decide & hit0 & hit1
+        cur = jnp.where(decide & (hit0 | hit1), first, node)
+        # A leaf enters the triangle queue as soon as the queue is free.
+        load = (cur < 0) & queue_free
+        code = -1 - cur
         row = jnp.where(load, code // MAX_LEAF_SIZE, row)
         row_end = jnp.where(load, code // MAX_LEAF_SIZE + code % MAX_LEAF_SIZE + 1, row_end)
-
-        pop = (is_internal & ~any_child) | load
+        pop = (decide & ~(hit0 | hit1)) | load
+        # Loading the near child (a leaf) while pushing the far one: take the far one
+        # directly instead of pushing and popping it.
+        swap = push & pop
+        push, pop = push & ~swap, pop & ~swap
         top = jnp.take_along_axis(stack, jnp.maximum(sp - 1, 0)[..., None], axis=-1)[..., 0]
         popped = jnp.where(sp > 0, top, _EMPTY)
-        node = jnp.where(is_internal & any_child, first, jnp.where(pop, popped, node))
+        node = jnp.where(swap, second, jnp.where(pop, popped, cur))
         sp = sp - (pop & (sp > 0)).astype(jnp.int32)
         # Push the far child; lanes that do not push write out of range (dropped).
         stack = _put_along_last(stack, jnp.where(push, sp, self.stack_size), second)
@@ -464,7 +490,16 @@ class BVH:
         # A lane whose answer is final (any-hit) stops here.
         node = jnp.where(done, _EMPTY, node)
         row_end = jnp.where(done, row, row_end)
-        return dict(node=node, stack=stack, sp=sp, row=row, row_end=row_end), acc_state
+        tri_t = jnp.where(done, jnp.inf, tri_t)
+
+        # Test the children of the new node; used next iteration.
+        is_internal = (node >= 0) & (node != _EMPTY)
+        b = gather_rows(self.node_bounds, jnp.where(is_internal, node, 0))
+        h0, n0 = kernels.ray_box(lanes, *(b[..., k] for k in range(6)), limit)
+        h1, n1 = kernels.ray_box(lanes, *(b[..., k] for k in range(6, 12)), limit)
+        near = jnp.stack([jnp.where(h0, n0, jnp.inf), jnp.where(h1, n1, jnp.inf)], axis=-1)
+        return dict(node=node, near=near, tested=is_internal, stack=stack, sp=sp, row=row,
+                    row_end=row_end, tri_t=tri_t, tri_row=tri_row), acc_state
 
 
 def _put_along_last(a: jax.Array, index: jax.Array, value: jax.Array) -> jax.Array:
