@@ -2,6 +2,9 @@
 ``build`` and a traversal step driven by :mod:`jaxcast.query`."""
 
 from .brute import BruteForce
+from .bsp import BSP, painter_order
 from .bvh import BVH
+from .grid import Grid
+from .octree import Octree
 
-__all__ = ["BVH", "BruteForce"]
+__all__ = ["BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree"]

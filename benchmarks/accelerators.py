@@ -1,0 +1,138 @@
+"""BVH vs uniform grid vs octree: Mrays/s, build time, memory; grid-resolution and
+octree-depth sweeps. Prints markdown tables; draws PNGs into benchmarks/results/ when
+matplotlib is installed.
+
+    python benchmarks/accelerators.py            # full: bunny + test meshes, 256x256 rays
+    python benchmarks/accelerators.py --quick    # fandisk only, 128x128 rays, short sweeps
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+import jaxcast as jc  # noqa: E402
+
+RESULTS = os.path.join(HERE, "results")
+
+
+def meshes(quick: bool):
+    tests = os.path.join(os.path.dirname(HERE), "tests", "data")
+    out = [("fandisk", os.path.join(tests, "fandisk.obj.gz"))]
+    if not quick:
+        out += [("rocker-arm", os.path.join(tests, "rocker-arm.obj.gz")),
+                ("bunny", os.path.join(HERE, "data", "stanford-bunny.obj"))]
+    return [(name, jc.load(path)) for name, path in out]
+
+
+def camera_rays(mesh, size: int):
+    lo, hi = mesh.bounds()
+    center, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    cam = jc.Camera.look_at(center + np.array([0.3, 0.4, 1.0]) * radius * 1.2, center,
+                            fov_deg=40.0, width=size, height=size)
+    return cam.rays()
+
+
+def measure(accel, rays, repeat: int = 2) -> tuple[float, float]:
+    """``(compile + first run s, Mrays/s of the best later run)``."""
+    t0 = time.perf_counter()
+    jc.closest_hit(accel, rays).t.block_until_ready()
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jc.closest_hit(accel, rays).t.block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return first, rays.count / best / 1e6
+
+
+def table(header, rows):
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def plot(name, xs, series, xlabel, logx=True):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    os.makedirs(RESULTS, exist_ok=True)
+    fig, axes = plt.subplots(1, len(series), figsize=(4 * len(series), 3.2))
+    for ax, (label, ys) in zip(np.atleast_1d(axes), series.items()):
+        ax.plot(xs, ys, "o-")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label)
+        if logx:
+            ax.set_xscale("log", base=2)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(RESULTS, f"{name}.png"), dpi=110)
+    plt.close(fig)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    size = 128 if args.quick else 256
+    print(f"# accelerators ({'quick' if args.quick else 'full'}): {size}x{size} camera rays, "
+          f"closest hit, {os.cpu_count()} CPU cores\n")
+    rows = []
+    for name, mesh in meshes(args.quick):
+        rays = camera_rays(mesh, size)
+        for label, build in (("BVH", lambda m: jc.BVH.build(m)), ("grid", lambda m: jc.Grid.build(m)),
+                             ("grid box-listed", lambda m: jc.Grid.build(m, overlap="box")),
+                             ("octree", lambda m: jc.Octree.build(m))):
+            accel = build(mesh)
+            first, mrays = measure(accel, rays)
+            s = accel.stats
+            shape = s.get("resolution") or s.get("depth")
+            rows.append((name, mesh.num_faces, label, shape, f"{mrays:.3f}", f"{s['build_seconds']:.2f}",
+                         f"{accel.nbytes / 2**20:.1f}", s.get("references", "-"), f"{first:.1f}"))
+            print(rows[-1], flush=True)
+    print()
+    print(table(["mesh", "tris", "structure", "shape", "Mrays/s", "build s", "MiB", "refs",
+                 "first call s"], rows))
+
+    sweep_mesh = meshes(True)[0][1]
+    rays = camera_rays(sweep_mesh, size)
+    res = [8, 16, 32, 64, 128] if args.quick else [8, 16, 32, 64, 128, 256]
+    grid_rows, mr, bt, mem = [], [], [], []
+    for n in res:
+        g = jc.Grid.build(sweep_mesh, resolution=n)
+        _, mrays = measure(g, rays, repeat=1)
+        s = g.stats
+        grid_rows.append((n, s["resolution"], f"{mrays:.3f}", f"{s['build_seconds']:.2f}",
+                          f"{g.nbytes / 2**20:.1f}", f"{s['references_per_triangle']:.2f}"))
+        mr.append(mrays), bt.append(s["build_seconds"]), mem.append(g.nbytes / 2**20)
+        print(grid_rows[-1], flush=True)
+    print("\n## grid resolution sweep (fandisk)\n")
+    print(table(["N (longest axis)", "cells", "Mrays/s", "build s", "MiB", "refs/tri"], grid_rows))
+    plot("grid_resolution", res, {"Mrays/s": mr, "build s": bt, "MiB": mem}, "resolution N")
+
+    depths = [2, 4, 6, 8] if args.quick else [2, 4, 6, 8, 10]
+    oct_rows, mr, bt, mem = [], [], [], []
+    for d in depths:
+        o = jc.Octree.build(sweep_mesh, max_depth=d)
+        _, mrays = measure(o, rays, repeat=1)
+        s = o.stats
+        oct_rows.append((d, s["leaves"], f"{mrays:.3f}", f"{s['build_seconds']:.2f}",
+                         f"{o.nbytes / 2**20:.1f}", f"{s['mean_leaf_size']:.1f}"))
+        mr.append(mrays), bt.append(s["build_seconds"]), mem.append(o.nbytes / 2**20)
+        print(oct_rows[-1], flush=True)
+    print("\n## octree depth sweep (fandisk, leaf_size 8)\n")
+    print(table(["max_depth", "leaves", "Mrays/s", "build s", "MiB", "mean leaf"], oct_rows))
+    plot("octree_depth", depths, {"Mrays/s": mr, "build s": bt, "MiB": mem}, "max_depth", logx=False)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,434 @@
+"""Uniform voxel grid: cell lists built on the host, 3D DDA traversal in JAX.
+
+The mesh's bounding box is cut into ``nx * ny * nz`` cells. Each cell lists the
+triangles that overlap it (``overlap="triangle"``, the default: the triangle/box
+separating-axis test of Akenine-Möller 2001) or whose bounding box overlaps it
+(``overlap="box"``). A ray walks the cells it pierces front to back with the 3D DDA of
+Amanatides and Woo, "A Fast Voxel Traversal Algorithm for Ray Tracing" (1987).
+
+Layout:
+
+=====================  ==================  ==========================================
+array                  shape, dtype        meaning
+=====================  ==================  ==========================================
+``cell_offsets``       (C+1,) int32        CSR offsets, cell ``c = ix + nx*(iy + ny*iz)``
+``cell_tris``          (R,) int32          triangle rows, cell after cell
+``triangles.coords``   (F, 9) float        triangles in input face order
+``triangles.prim``     (F,) int32          input face index of each row (identity)
+``lower``              (3,) float          grid box's low corner
+``cell_size``          (3,) float          cell extent per axis
+=====================  ==================  ==========================================
+
+Robustness. Triangles are listed in every cell they overlap after the cell was grown
+by ``margin`` on every side (a small fraction of a cell, and at least about 100
+float32 ulps of the scene's coordinates), so rounding in the DDA's cell choice, in the
+hit point and in the listing test never drops a triangle a ray meets. A ray lying
+exactly in a cell plane (a zero direction component) stays in one column of cells;
+triangles on that plane are listed on both sides.
+
+Early exit (the voxel-membership rule). A hit found while visiting a cell is kept, but
+the walk stops only once the nearest hit so far lies before the point where the ray
+enters the next cell. A triangle that spans cells 1 and 2 and is hit inside cell 2 so
+cannot end the search in cell 1 while a nearer triangle waits in cell 2; this is the
+rule "a hit counts only if it lies in the current cell (closed)", applied to the
+walk's stopping test rather than to the triangle test. Keeping the hit also means a
+triangle is never lost to rounding at a cell boundary (it need not be met again in
+the next cell), so ``test_triangles``' ``limit`` is not needed here.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import kernels
+from .._pytree import pytree_dataclass, replace, static_field
+from ..geometry import Mesh, TriangleTable, float_dtype
+from .base import BuildInfo, array_bytes, gather_rows, select_lanes, test_triangles
+
+__all__ = ["Grid", "default_resolution"]
+
+MAX_RESOLUTION = 1024
+MAX_CELLS = 2**27  # offsets alone are then 512 MiB
+OVERLAP_TESTS = ("triangle", "box")
+_PAIR_CHUNK = 1 << 22  # (cell, triangle) candidate pairs tested at once on the host
+
+
+# --- host-side helpers shared with the octree -----------------------------------------
+def is_int(x: Any) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
+
+
+def check_mesh(mesh: Any) -> None:
+    if not isinstance(mesh, Mesh):
+        raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
+    if isinstance(mesh.vertices, jax.core.Tracer):
+        raise ValueError("mesh.vertices must be concrete to build; inside jit, use refit")
+
+
+def check_overlap(overlap: Any) -> str:
+    if overlap not in OVERLAP_TESTS:
+        raise ValueError(f"overlap must be one of {OVERLAP_TESTS}, got {overlap!r}")
+    return overlap
+
+
+def scene_box(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)`` of triangle points ``(F, 3, 3)``, flat axes padded to a thin slab
+    (1e-3 of the largest extent, or 1 for a scene that is a single point), so every
+    cell has a positive size."""
+    lo, hi = pts.min(axis=(0, 1)), pts.max(axis=(0, 1))
+    extent = hi - lo
+    thinnest = 1e-3 * extent.max() if extent.max() > 0 else 1.0
+    pad = np.maximum(thinnest - extent, 0) / 2
+    return lo - pad, hi + pad
+
+
+def listing_margin(lo: np.ndarray, hi: np.ndarray, cell: np.ndarray) -> float:
+    """How far (scene units) cells are grown for listing: 1e-3 of the smallest cell, and
+    at least 2^-16 (about 128 float32 ulps) of the largest coordinate magnitude."""
+    scale = float(max(np.abs(lo).max(), np.abs(hi).max(), (hi - lo).max()))
+    return float(max(1e-3 * cell.min(), 2.0**-16 * scale))
+
+
+def triangle_box_overlap(v0, v1, v2, center, half) -> np.ndarray:
+    """Separating-axis test of triangles against axis-aligned boxes, pairwise.
+
+    Akenine-Möller, "Fast 3D Triangle-Box Overlap Testing" (JGT 2001): the box's three
+    face normals, the triangle's normal and the nine edge-cross-axis products. All
+    arguments ``(K, 3)`` float64; returns ``(K,)`` bool. Closed boxes: touching counts.
+    Degenerate triangles are tested as the segment or point they are.
+    """
+    a, b, c = v0 - center, v1 - center, v2 - center
+    sep = np.zeros(a.shape[0], bool)
+    for k in range(3):  # box face normals
+        sep |= (np.minimum(np.minimum(a[:, k], b[:, k]), c[:, k]) > half[:, k])
+        sep |= (np.maximum(np.maximum(a[:, k], b[:, k]), c[:, k]) < -half[:, k])
+    edges = (b - a, c - b, a - c)
+    normal = np.cross(edges[0], edges[1])
+    r = (np.abs(normal) * half).sum(axis=1)
+    sep |= np.abs((normal * a).sum(axis=1)) > r
+    for e in edges:
+        for k in range(3):
+            # axis = unit_k x e
+            axis = np.zeros_like(e)
+            i, j = (k + 1) % 3, (k + 2) % 3
+            axis[:, i] = -e[:, j]
+            axis[:, j] = e[:, i]
+            pa, pb, pc = (axis * a).sum(1), (axis * b).sum(1), (axis * c).sum(1)
+            rad = (np.abs(axis) * half).sum(axis=1)
+            sep |= (np.minimum(np.minimum(pa, pb), pc) > rad) | (np.maximum(np.maximum(pa, pb), pc) < -rad)
+    return ~sep
+
+
+def list_cells(pts: np.ndarray, lower: np.ndarray, cell: np.ndarray, shape, margin: float,
+               overlap: str):
+    """Every (cell, triangle) pair where the triangle overlaps the cell grown by ``margin``.
+
+    ``pts``: ``(F, 3, 3)`` float64; cells of size ``cell`` from ``lower``, ``shape``
+    cells per axis. Returns ``(cell_id (R,) int64, tri (R,) int64)`` sorted by cell id,
+    triangles ascending within a cell. Vectorized over pairs, in chunks of about 4M
+    candidate pairs so thin triangles across big grids stay within memory.
+    """
+    n = np.asarray(shape, np.int64)
+    lo_i = np.clip(np.floor((pts.min(axis=1) - margin - lower) / cell), 0, n - 1).astype(np.int64)
+    hi_i = np.clip(np.floor((pts.max(axis=1) + margin - lower) / cell), 0, n - 1).astype(np.int64)
+    size = hi_i - lo_i + 1  # (F, 3)
+    count = size.prod(axis=1)
+    ends = np.cumsum(count)
+    cells_out, tris_out = [], []
+    start = 0
+    while start < count.size:
+        # Triangles [start, stop): about _PAIR_CHUNK candidate pairs, at least one triangle.
+        base = ends[start - 1] if start else 0
+        stop = max(int(np.searchsorted(ends, base + _PAIR_CHUNK, side="right")), start + 1)
+        tri = np.repeat(np.arange(start, stop), count[start:stop])
+        local = np.arange(tri.size) - np.repeat(ends[start:stop] - count[start:stop] - base, count[start:stop])
+        sx, sy = size[tri, 0], size[tri, 1]
+        ijk = lo_i[tri] + np.stack([local % sx, (local // sx) % sy, local // (sx * sy)], axis=1)
+        if overlap == "triangle":
+            center = lower + (ijk + 0.5) * cell
+            half = np.broadcast_to(cell / 2 + margin, center.shape)
+            keep = triangle_box_overlap(pts[tri, 0], pts[tri, 1], pts[tri, 2], center, half)
+            tri, ijk = tri[keep], ijk[keep]
+        cells_out.append(ijk[:, 0] + n[0] * (ijk[:, 1] + n[1] * ijk[:, 2]))
+        tris_out.append(tri)
+        start = stop
+    cell_id = np.concatenate(cells_out)
+    tri = np.concatenate(tris_out)
+    order = np.argsort(cell_id, kind="stable")
+    return cell_id[order], tri[order]
+
+
+def check_refit_vertices(vertices: Any, num_vertices: int, anchor: Any, margin: Any, what: str):
+    """Shape check and, for concrete vertices, the refit bound (see ``Grid.refit``)."""
+    if not hasattr(vertices, "shape"):
+        vertices = np.asarray(vertices)
+    if tuple(vertices.shape) != (num_vertices, 3):
+        raise ValueError(f"vertices must have shape ({num_vertices}, 3) like the built mesh, "
+                         f"got {tuple(vertices.shape)}")
+    if isinstance(vertices, jax.core.Tracer) or isinstance(anchor, jax.core.Tracer):
+        return vertices
+    v = np.asarray(vertices, np.float64)
+    if not np.all(np.isfinite(v)):
+        raise ValueError("vertices must be finite")
+    moved = float(np.abs(v - np.asarray(anchor, np.float64)).max()) if v.size else 0.0
+    allowed = 0.5 * float(margin)
+    if moved > allowed:
+        raise ValueError(
+            f"vertices moved up to {moved:.3g} from the built mesh, more than this {what}'s "
+            f"refit tolerance {allowed:.3g}: cell lists depend on positions, rebuild with "
+            f"{what}.build(jc.Mesh(vertices, faces))"
+        )
+    return vertices
+
+
+def default_resolution(num_triangles: int, extent: np.ndarray) -> tuple:
+    """pbrt-v1's heuristic: about ``3 * cbrt(F)`` cells along the longest axis, cubic-ish
+    cells, each axis clamped to [1, 256]."""
+    extent = np.asarray(extent, np.float64)
+    per_unit = 3.0 * np.cbrt(num_triangles) / extent.max()
+    return tuple(int(x) for x in np.clip(np.round(extent * per_unit), 1, 256))
+
+
+def _resolution(resolution: Any, num_triangles: int, extent: np.ndarray) -> tuple:
+    if resolution is None:
+        return default_resolution(num_triangles, extent)
+    if is_int(resolution):
+        # An int is the cell count along the longest axis; the others follow with
+        # near-cubic cells.
+        if not 1 <= resolution <= MAX_RESOLUTION:
+            raise ValueError(f"resolution must be in [1, {MAX_RESOLUTION}], got {resolution!r}")
+        per_unit = resolution / extent.max()
+        return tuple(int(x) for x in np.clip(np.round(extent * per_unit), 1, resolution))
+    try:
+        res = tuple(resolution)
+    except TypeError:
+        raise ValueError(f"resolution must be None, an int or (nx, ny, nz), got {resolution!r}") from None
+    if len(res) != 3 or not all(is_int(r) and 1 <= r <= MAX_RESOLUTION for r in res):
+        raise ValueError(
+            f"resolution must be None, an int or three ints in [1, {MAX_RESOLUTION}], got {resolution!r}")
+    return tuple(int(r) for r in res)
+
+
+# --- the grid ---------------------------------------------------------------------------
+@pytree_dataclass
+class Grid:
+    """A uniform voxel grid over a triangle mesh.
+
+    Build with :meth:`Grid.build`; query with :func:`jaxcast.closest_hit`,
+    :func:`jaxcast.any_hit`. The layout is described in this module's docstring.
+    """
+
+    triangles: TriangleTable
+    cell_offsets: jax.Array
+    cell_tris: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    cell_size: jax.Array
+    margin: jax.Array
+    faces: jax.Array
+    anchor: jax.Array
+    resolution: tuple = static_field()
+    num_vertices: int = static_field()
+    cells_per_step: int = static_field()
+    info: BuildInfo = static_field()
+
+    @classmethod
+    def build(cls, mesh: Mesh, resolution: Any = None, *, overlap: str = "triangle",
+              cells_per_step: int = 2) -> "Grid":
+        """Build on the host (NumPy, vectorized over (cell, triangle) pairs).
+
+        Args:
+          mesh: a :class:`jaxcast.Mesh` (concrete vertices).
+          resolution: cells per axis. ``None``: :func:`default_resolution` (about
+            ``3 * cbrt(F)`` along the longest axis, as pbrt-v1). An int ``n``: ``n``
+            cells along the longest axis, near-cubic cells. ``(nx, ny, nz)``: exactly
+            that. Each in [1, 1024], at most 2^27 cells.
+          overlap: ``"triangle"`` lists a triangle in the cells it overlaps (SAT),
+            ``"box"`` in the cells its bounding box overlaps (more references, faster
+            build).
+          cells_per_step: cells the walk may advance per loop iteration while the
+            cells it enters are empty (1 to 8).
+
+        Raises ``ValueError`` naming the argument for bad parameters.
+        """
+        check_mesh(mesh)
+        check_overlap(overlap)
+        if not is_int(cells_per_step) or not 1 <= cells_per_step <= 8:
+            raise ValueError(f"cells_per_step must be an integer in [1, 8], got {cells_per_step!r}")
+        t0 = time.perf_counter()
+        verts = np.asarray(mesh.vertices, np.float64)
+        faces = np.asarray(mesh.faces)
+        pts = verts[faces]
+        lo, hi = scene_box(pts)
+        shape = _resolution(resolution, mesh.num_faces, hi - lo)
+        num_cells = int(np.prod(shape, dtype=np.int64))
+        if num_cells > MAX_CELLS:
+            raise ValueError(f"resolution {shape} gives {num_cells} cells; at most {MAX_CELLS} are supported")
+        cell = (hi - lo) / np.asarray(shape)
+        margin = listing_margin(lo, hi, cell)
+        cell_id, tri = list_cells(pts, lo, cell, shape, margin, overlap)
+        if tri.size >= 2**31:
+            raise ValueError(f"resolution {shape} lists {tri.size} triangle references; at most 2^31 - 1 fit")
+        offsets = np.zeros(num_cells + 1, np.int64)
+        np.cumsum(np.bincount(cell_id, minlength=num_cells), out=offsets[1:])
+        dtype = float_dtype(mesh.vertices)
+        coords = np.asarray(mesh.vertices, dtype)[faces].reshape(-1, 9)
+        obj = object.__new__(cls)
+        for k, v in dict(
+            triangles=TriangleTable(coords=jnp.asarray(coords),
+                                    prim=jnp.arange(mesh.num_faces, dtype=jnp.int32)),
+            cell_offsets=jnp.asarray(offsets.astype(np.int32)),
+            cell_tris=jnp.asarray(tri.astype(np.int32)),
+            lower=jnp.asarray(lo, dtype), upper=jnp.asarray(hi, dtype),
+            cell_size=jnp.asarray(cell, dtype), margin=jnp.asarray(margin, dtype),
+            faces=jnp.asarray(faces.astype(np.int32)), anchor=jnp.asarray(mesh.vertices),
+            resolution=shape, num_vertices=mesh.num_vertices,
+            cells_per_step=int(cells_per_step), info=None,
+        ).items():
+            object.__setattr__(obj, k, v)
+        jax.block_until_ready(obj.cell_tris)
+        seconds = time.perf_counter() - t0
+        per_cell = np.diff(offsets)
+        info = BuildInfo(seconds, (
+            ("triangles", mesh.num_faces),
+            ("resolution", shape),
+            ("cells", num_cells),
+            ("nonempty_cells", int(np.count_nonzero(per_cell))),
+            ("references", int(tri.size)),
+            ("references_per_triangle", float(tri.size / mesh.num_faces)),
+            ("max_per_cell", int(per_cell.max())),
+            ("overlap", overlap),
+        ))
+        return replace(obj, info=info)
+
+    def refit(self, vertices: Any) -> "Grid":
+        """The same cell lists over moved vertices ``(V, 3)``; jittable, differentiable.
+
+        Cell lists depend on where triangles are, so a refit is only correct while no
+        vertex moves farther than half the listing margin (``stats["margin"] / 2``, a
+        small fraction of a cell) from where it was at build time: enough for
+        gradients with respect to vertex positions (hit attributes then carry
+        gradients to ``vertices``), not for animation. Concrete vertices that move
+        farther raise ``ValueError`` (rebuild instead); traced vertices cannot be
+        checked, and moving them farther may miss hits.
+        """
+        vertices = check_refit_vertices(vertices, self.num_vertices, self.anchor, self.margin, "Grid")
+        dtype = float_dtype(vertices, self.triangles.coords)
+        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
+        return replace(self, triangles=replace(self.triangles, coords=coords))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays traversal reads (cell lists, triangles, grid box)."""
+        return array_bytes((self.cell_offsets, self.cell_tris, self.triangles, self.lower,
+                            self.upper, self.cell_size))
+
+    @property
+    def stats(self) -> dict:
+        """Build time (s), memory (bytes), resolution and list sizes."""
+        return {**self.info.as_dict(), "nbytes": self.nbytes, "margin": float(self.margin),
+                "nbytes_with_refit_data": array_bytes(self)}
+
+    def __repr__(self) -> str:
+        return (f"Grid(triangles={self.triangles.size}, resolution={self.resolution}, "
+                f"references={self.cell_tris.shape[0]})")
+
+    # --- traversal -----------------------------------------------------------------
+    def _axes(self, lanes: kernels.RayLanes):
+        """Per axis: ``(origin, direction, 1/direction, lower, cell size, cells)``."""
+        return ((lanes.ox, lanes.dx, lanes.inv_x, self.lower[0], self.cell_size[0], self.resolution[0]),
+                (lanes.oy, lanes.dy, lanes.inv_y, self.lower[1], self.cell_size[1], self.resolution[1]),
+                (lanes.oz, lanes.dz, lanes.inv_z, self.lower[2], self.cell_size[2], self.resolution[2]))
+
+    @staticmethod
+    def _next_crossing(i, o, d, inv, lower, size):
+        """``t`` where the ray leaves cell ``i`` along this axis; ``inf`` if it never does
+        (zero direction component: avoids ``0 * inf``)."""
+        plane = lower + (i + (d > 0).astype(i.dtype)).astype(o.dtype) * size
+        return jnp.where(d == 0, jnp.inf, (plane - o) * inv)
+
+    def traversal_init(self, lanes: kernels.RayLanes) -> dict:
+        """Clip the ray to the grid box (grown by the margin) and find its first cell.
+
+        A ray that misses the box (or whose ``[tmin, tmax]`` misses it, or that is NaN)
+        starts with nothing to do. Rays starting inside start at ``tmin``.
+        """
+        m = self.margin
+        lo, hi = self.lower - m, self.upper + m
+        inside, t_enter = kernels.ray_box(lanes, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2], lanes.tmax)
+        t_enter = jnp.where(inside, t_enter, 0)
+        cell, t_next = [], []
+        for o, d, inv, lower, size, n in self._axes(lanes):
+            p = o + t_enter * d
+            i = jnp.clip(jnp.floor((p - lower) / size), 0, n - 1)
+            i = jnp.where(inside, i, 0).astype(jnp.int32)
+            cell.append(i)
+            t_next.append(self._next_crossing(i, o, d, inv, lower, size))
+        zero = jnp.zeros(lanes.ox.shape, jnp.int32)
+        return dict(ix=cell[0], iy=cell[1], iz=cell[2], tx=t_next[0], ty=t_next[1], tz=t_next[2],
+                    t_cell=t_enter, live=inside, row=zero, row_end=zero)
+
+    def traversal_active(self, st: dict) -> jax.Array:
+        return st["live"] | (st["row"] < st["row_end"])
+
+    def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
+        """Lanes in ``mask`` start over with rays ``lanes`` (all state is per-lane scalars)."""
+        return select_lanes(mask, self.traversal_init(lanes), st)
+
+    def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
+        """One iteration: test one triangle of the loaded cell and, once its list is
+        done, load the next cell along the ray (up to ``cells_per_step`` while they are
+        empty).
+
+        State: the "cursor" cell ``(ix, iy, iz)`` not yet loaded, entered at
+        ``t_cell``; ``tx, ty, tz`` where the ray leaves it along each axis; ``live``
+        while the cursor still needs visiting; ``row, row_end`` the loaded cell's
+        remaining triangle references.
+        """
+        row, row_end = st["row"], st["row_end"]
+        pending = row < row_end
+        tri_row = gather_rows(self.cell_tris, jnp.minimum(row, self.cell_tris.shape[0] - 1))
+        acc_state = test_triangles(self.triangles, lanes, tri_row, pending, acc, acc_state, kernel)
+        row = row + pending.astype(jnp.int32)
+        done = acc.done(acc_state)
+        limit = acc.limit(acc_state, lanes)
+
+        nx, ny, nz = self.resolution
+        ix, iy, iz, tx, ty, tz = st["ix"], st["iy"], st["iz"], st["tx"], st["ty"], st["tz"]
+        t_cell = st["t_cell"]
+        # Every hit so far nearer than where the cursor cell starts is final.
+        live = st["live"] & ~done & (t_cell <= limit)
+        (ox, dx, invx, lox, csx, _), (oy, dy, invy, loy, csy, _), (oz, dz, invz, loz, csz, _) = self._axes(lanes)
+        for _ in range(self.cells_per_step):
+            load = live & (row >= row_end)
+            # Lanes not loading may hold a cursor outside the grid: clamp the index.
+            cell = (jnp.clip(ix, 0, nx - 1)
+                    + nx * (jnp.clip(iy, 0, ny - 1) + ny * jnp.clip(iz, 0, nz - 1)))
+            start = gather_rows(self.cell_offsets, cell)
+            end = gather_rows(self.cell_offsets, cell + 1)
+            row = jnp.where(load, start, row)
+            row_end = jnp.where(load, end, row_end)
+            # Step to the neighbour across the nearest cell face (x before y before z on
+            # ties: through an edge or corner the walk takes one face at a time).
+            t_exit = jnp.minimum(jnp.minimum(tx, ty), tz)
+            step_x = load & (tx <= jnp.minimum(ty, tz))
+            step_y = load & ~step_x & (ty <= tz)
+            step_z = load & ~step_x & ~step_y
+            ix = ix + jnp.where(step_x, jnp.where(dx > 0, 1, -1), 0)
+            iy = iy + jnp.where(step_y, jnp.where(dy > 0, 1, -1), 0)
+            iz = iz + jnp.where(step_z, jnp.where(dz > 0, 1, -1), 0)
+            tx = jnp.where(step_x, self._next_crossing(ix, ox, dx, invx, lox, csx), tx)
+            ty = jnp.where(step_y, self._next_crossing(iy, oy, dy, invy, loy, csy), ty)
+            tz = jnp.where(step_z, self._next_crossing(iz, oz, dz, invz, loz, csz), tz)
+            t_cell = jnp.where(load, t_exit, t_cell)
+            outside = (ix < 0) | (ix >= nx) | (iy < 0) | (iy >= ny) | (iz < 0) | (iz >= nz)
+            # t_exit is inf only for a zero direction (inside jit): one cell, then stop.
+            live = live & ~(load & (outside | ~(t_exit < jnp.inf) | (t_exit > limit)))
+        row_end = jnp.where(done, row, row_end)
+        return dict(ix=ix, iy=iy, iz=iz, tx=tx, ty=ty, tz=tz, t_cell=t_cell, live=live,
+                    row=row, row_end=row_end), acc_state

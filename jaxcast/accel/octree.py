@@ -1,0 +1,383 @@
+"""Octree: cubes split in eight where triangles are, built on the host; front-to-back
+traversal in JAX with a stack of children ordered by entry distance.
+
+The root is the cube around the mesh's bounding box. A cube holding more than
+``leaf_size`` triangles (and shallower than ``max_depth``) is split into its eight
+octants; octants no triangle overlaps are not stored. Triangles are referenced only at
+leaves, listed like :class:`jaxcast.Grid` lists them (triangle/box overlap of the cell
+grown by a small margin; see :mod:`jaxcast.accel.grid`).
+
+Layout (internal nodes numbered breadth-first, root 0; leaves numbered separately):
+
+=====================  ==================  ==========================================
+array                  shape, dtype        meaning
+=====================  ==================  ==========================================
+``node_cube``          (I, 4) float        low corner ``x y z`` and edge length
+``node_children``      (I, 8) int32        octant ``bx + 2 by + 4 bz``: ``>= 0``
+                                           internal node, ``< 0`` leaf ``-1 - leaf``,
+                                           ``EMPTY`` (int32 max) absent
+``leaf_offsets``       (L+1,) int32        CSR offsets into ``leaf_tris``
+``leaf_tris``          (R,) int32          triangle rows, leaf after leaf
+``triangles``          (F, 9), (F,)        triangles in input face order
+=====================  ==================  ==========================================
+
+Traversal. At an internal node the ray is tested against the eight octants (grown by
+the margin, so a ray lying exactly in a splitting plane is inside the octants on both
+sides) with the slab test over the node's 3 x 4 planes; the octants it meets are sorted
+by entry distance and pushed so the nearest is visited next, the others in order after
+it. A popped entry whose entry distance lies beyond the nearest hit so far is skipped.
+As in the grid, hits are kept whichever leaf they were met in, and a leaf is skipped
+only once the nearest hit lies before where the ray enters it: the voxel-membership
+rule applied at the visit, never losing a triangle to rounding at a boundary.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import kernels
+from .._pytree import pytree_dataclass, replace, static_field
+from ..geometry import Mesh, TriangleTable, float_dtype
+from .base import BuildInfo, array_bytes, gather_rows, test_triangles
+from .grid import (check_mesh, check_overlap, check_refit_vertices, is_int, listing_margin,
+                   scene_box, triangle_box_overlap)
+
+__all__ = ["Octree", "default_max_depth"]
+
+MAX_DEPTH = 20
+EMPTY = np.int32(np.iinfo(np.int32).max)
+_POPS_PER_STEP = 3  # stack entries a lane may skip (or pop) in one iteration
+# Octant bits in child order: bit 0 x, bit 1 y, bit 2 z.
+_OCTANTS = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)], np.int64)
+
+
+
+def default_max_depth(num_triangles: int) -> int:
+    """``ceil(log2(3 cbrt(F))) + 1``: one level finer than a grid of pbrt-v1's default
+    resolution (``3 cbrt(F)`` cells along the longest axis), since the octree only
+    subdivides where triangles are. Clamped to [1, 12]."""
+    return int(np.clip(np.ceil(np.log2(3 * np.cbrt(max(num_triangles, 1)))) + 1, 1, 12))
+
+
+def _build_tree(pts: np.ndarray, root_lo: np.ndarray, root_size: float, margin: float,
+                max_depth: int, leaf_size: int, overlap: str):
+    """Level-by-level subdivision, vectorized over (node, triangle) pairs of a level.
+
+    Returns ``(cube (I, 4), children (I, 8), leaf_offsets (L+1,), leaf_tris (R,),
+    depth_reached, leaf_depths (L,))``.
+    """
+    n_tris = pts.shape[0]
+    tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
+    # Current level: node cubes and their (node, triangle) pairs, node-sorted.
+    level_lo = root_lo[None].astype(np.float64)
+    pair_node = np.zeros(n_tris, np.int64)
+    pair_tri = np.arange(n_tris, dtype=np.int64)
+    size = float(root_size)
+    cubes, children_rows = [], []  # per level, internal nodes
+    leaf_tris, leaf_counts, leaf_depths = [], [], []
+    n_internal = 0
+    n_leaves = 0
+    parent_slots = None  # (parent global internal id, octant) of this level's nodes
+    depth = 0
+    while level_lo.shape[0]:
+        k = level_lo.shape[0]
+        count = np.bincount(pair_node, minlength=k)
+        split = (count > leaf_size) & (depth < max_depth)
+        # Codes of this level's nodes: internal ids continue the breadth-first count.
+        internal_rank = np.cumsum(split) - 1
+        leaf_rank = np.cumsum(~split) - 1
+        code = np.where(split, n_internal + internal_rank, -1 - (n_leaves + leaf_rank))
+        if parent_slots is not None:
+            par, octant = parent_slots
+            children_rows[-1][par - (n_internal - children_rows[-1].shape[0]), octant] = code
+        # Leaves of this level, in leaf order (pairs are node-sorted already).
+        is_leaf_pair = ~split[pair_node]
+        leaf_tris.append(pair_tri[is_leaf_pair])
+        leaf_counts.append(count[~split])
+        leaf_depths.append(np.full(int((~split).sum()), depth))
+        n_leaves += int((~split).sum())
+        if not split.any():
+            break
+        split_ids = np.flatnonzero(split)
+        cubes.append(np.concatenate([level_lo[split_ids], np.full((split_ids.size, 1), size)], axis=1))
+        children_rows.append(np.full((split_ids.size, 8), EMPTY, np.int64))
+        n_internal += split_ids.size
+        # Pairs of split nodes against each of their eight octants.
+        sel = split[pair_node]
+        p_node = internal_rank[pair_node[sel]]  # index among this level's split nodes
+        p_tri = pair_tri[sel]
+        half = size / 2
+        oct_lo = level_lo[split_ids][p_node][:, None, :] + _OCTANTS[None] * half  # (Q, 8, 3)
+        t_lo, t_hi = tri_lo[p_tri][:, None, :], tri_hi[p_tri][:, None, :]
+        keep = np.all((t_lo <= oct_lo + half + margin) & (t_hi >= oct_lo - margin), axis=2)
+        q, o = np.nonzero(keep)
+        if overlap == "triangle" and q.size:
+            center = oct_lo[q, o] + half / 2
+            ok = triangle_box_overlap(pts[p_tri[q], 0], pts[p_tri[q], 1], pts[p_tri[q], 2], center,
+                                      np.full_like(center, half / 2 + margin))
+            q, o = q[ok], o[ok]
+        # Child nodes: distinct (split node, octant) pairs, in (node, octant) order.
+        key = p_node[q] * 8 + o
+        uniq, child = np.unique(key, return_inverse=True)
+        order = np.argsort(child, kind="stable")
+        pair_node, pair_tri = child[order], p_tri[q][order]
+        level_lo = level_lo[split_ids][uniq // 8] + _OCTANTS[uniq % 8] * half
+        parent_slots = (n_internal - split_ids.size + uniq // 8, uniq % 8)
+        size = half
+        depth += 1
+    if n_internal == 0:
+        # The root is a leaf; keep one unreachable internal node so arrays are never empty.
+        cubes.append(np.concatenate([root_lo, [root_size]])[None])
+        children_rows.append(np.full((1, 8), EMPTY, np.int64))
+    cube = np.concatenate(cubes)
+    children = np.concatenate(children_rows).astype(np.int32)
+    counts = np.concatenate(leaf_counts)
+    offsets = np.zeros(counts.size + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return cube, children, offsets, np.concatenate(leaf_tris), depth, np.concatenate(leaf_depths)
+
+
+@pytree_dataclass
+class Octree:
+    """An octree over a triangle mesh (see this module's docstring for the layout).
+
+    Build with :meth:`Octree.build`; query with :func:`jaxcast.closest_hit`,
+    :func:`jaxcast.any_hit`.
+    """
+
+    triangles: TriangleTable
+    node_cube: jax.Array
+    node_children: jax.Array
+    leaf_offsets: jax.Array
+    leaf_tris: jax.Array
+    root_box: jax.Array
+    margin: jax.Array
+    faces: jax.Array
+    anchor: jax.Array
+    root_code: int = static_field()
+    stack_size: int = static_field()
+    num_vertices: int = static_field()
+    info: BuildInfo = static_field()
+
+    @classmethod
+    def build(cls, mesh: Mesh, max_depth: int | None = None, leaf_size: int = 8, *,
+              overlap: str = "triangle") -> "Octree":
+        """Build on the host (NumPy, one level at a time, vectorized over pairs).
+
+        Args:
+          mesh: a :class:`jaxcast.Mesh` (concrete vertices).
+          max_depth: deepest level a leaf may have (the root is level 0; 0 makes one
+            leaf of everything). ``None``: :func:`default_max_depth`. At most 20.
+          leaf_size: a cube holding more triangles than this is split (while above
+            ``max_depth``); at least 1.
+          overlap: ``"triangle"`` (SAT) or ``"box"``, as in :meth:`jaxcast.Grid.build`.
+
+        Raises ``ValueError`` naming the argument for bad parameters.
+        """
+        check_mesh(mesh)
+        check_overlap(overlap)
+        if max_depth is None:
+            max_depth = default_max_depth(mesh.num_faces)
+        if not is_int(max_depth) or not 0 <= max_depth <= MAX_DEPTH:
+            raise ValueError(f"max_depth must be None or an integer in [0, {MAX_DEPTH}], got {max_depth!r}")
+        if not is_int(leaf_size) or leaf_size < 1:
+            raise ValueError(f"leaf_size must be a positive integer, got {leaf_size!r}")
+        t0 = time.perf_counter()
+        verts = np.asarray(mesh.vertices, np.float64)
+        faces = np.asarray(mesh.faces)
+        pts = verts[faces]
+        lo, hi = scene_box(pts)
+        size = float((hi - lo).max())
+        finest = np.full(3, size / 2.0**max_depth)
+        margin = listing_margin(lo, lo + size, finest)
+        cube, children, offsets, tris, depth, leaf_depths = _build_tree(
+            pts, lo, size, margin, int(max_depth), int(leaf_size), overlap)
+        if tris.size >= 2**31:
+            raise ValueError(f"max_depth {max_depth} lists {tris.size} triangle references; at most 2^31 - 1 fit")
+        dtype = float_dtype(mesh.vertices)
+        coords = np.asarray(mesh.vertices, dtype)[faces].reshape(-1, 9)
+        root_code = 0 if depth > 0 else -1  # depth 0: the root is the only leaf
+        root_box = np.concatenate([lo - margin, lo + size + margin])
+        obj = object.__new__(cls)
+        for k, v in dict(
+            triangles=TriangleTable(coords=jnp.asarray(coords),
+                                    prim=jnp.arange(mesh.num_faces, dtype=jnp.int32)),
+            node_cube=jnp.asarray(cube, dtype), node_children=jnp.asarray(children),
+            leaf_offsets=jnp.asarray(offsets.astype(np.int32)),
+            leaf_tris=jnp.asarray(tris.astype(np.int32)),
+            root_box=jnp.asarray(root_box, dtype), margin=jnp.asarray(margin, dtype),
+            faces=jnp.asarray(faces.astype(np.int32)), anchor=jnp.asarray(mesh.vertices),
+            root_code=int(root_code),
+            # Each internal level replaces one entry by at most eight.
+            stack_size=7 * max(int(depth), 1) + 1,
+            num_vertices=mesh.num_vertices, info=None,
+        ).items():
+            object.__setattr__(obj, k, v)
+        jax.block_until_ready(obj.leaf_tris)
+        seconds = time.perf_counter() - t0
+        per_leaf = np.diff(offsets)
+        info = BuildInfo(seconds, (
+            ("triangles", mesh.num_faces),
+            ("max_depth", int(max_depth)),
+            ("depth", int(depth)),
+            ("internal_nodes", int(children.shape[0]) if root_code == 0 else 0),
+            ("leaves", int(per_leaf.size)),
+            ("references", int(tris.size)),
+            ("references_per_triangle", float(tris.size / mesh.num_faces)),
+            ("mean_leaf_size", float(per_leaf.mean())),
+            ("max_leaf_size", int(per_leaf.max())),
+            ("overlap", overlap),
+        ))
+        return replace(obj, info=info)
+
+    def refit(self, vertices: Any) -> "Octree":
+        """The same tree over moved vertices ``(V, 3)``; jittable, differentiable.
+
+        As for :meth:`jaxcast.Grid.refit`: leaf lists depend on positions, so only
+        moves up to half the listing margin (``stats["margin"] / 2``) keep it correct
+        (enough for gradients); concrete vertices that move farther raise
+        ``ValueError`` (rebuild instead), traced ones are not checked.
+        """
+        vertices = check_refit_vertices(vertices, self.num_vertices, self.anchor, self.margin, "Octree")
+        dtype = float_dtype(vertices, self.triangles.coords)
+        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
+        return replace(self, triangles=replace(self.triangles, coords=coords))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays traversal reads (nodes, leaf lists, triangles)."""
+        return array_bytes((self.node_cube, self.node_children, self.leaf_offsets, self.leaf_tris,
+                            self.triangles, self.root_box))
+
+    @property
+    def stats(self) -> dict:
+        """Build time (s), memory (bytes) and tree shape."""
+        return {**self.info.as_dict(), "nbytes": self.nbytes, "margin": float(self.margin),
+                "nbytes_with_refit_data": array_bytes(self)}
+
+    def __repr__(self) -> str:
+        s = self.info.as_dict() if self.info else {}
+        return (f"Octree(triangles={self.triangles.size}, depth={s.get('depth')}, "
+                f"leaves={s.get('leaves')}, references={self.leaf_tris.shape[0]})")
+
+    # --- traversal -----------------------------------------------------------------
+    def traversal_init(self, lanes: kernels.RayLanes) -> dict:
+        p = lanes.ox.shape
+        return dict(self.traversal_init_counters(lanes),
+                    stack=jnp.zeros(p + (self.stack_size,), jnp.int32),
+                    stack_t=jnp.zeros(p + (self.stack_size,), lanes.ox.dtype))
+
+    def traversal_active(self, st: dict) -> jax.Array:
+        return (st["node"] != EMPTY) | (st["row"] < st["row_end"]) | (st["sp"] > 0)
+
+    def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
+        """Lanes in ``mask`` start over with rays ``lanes``; the stacks are left as they
+        are (``sp = 0`` empties them), so their buffers are never copied."""
+        fresh = self.traversal_init_counters(lanes)
+        return dict(st, **{k: jnp.where(mask, v, st[k]) for k, v in fresh.items()})
+
+    def traversal_init_counters(self, lanes: kernels.RayLanes) -> dict:
+        b = self.root_box
+        hit, _ = kernels.ray_box(lanes, b[0], b[1], b[2], b[3], b[4], b[5], lanes.tmax)
+        zero = jnp.zeros(lanes.ox.shape, jnp.int32)
+        return dict(node=jnp.where(hit, jnp.int32(self.root_code), EMPTY), sp=zero, row=zero,
+                    row_end=zero)
+
+    def _octant_entries(self, node: jax.Array, lanes: kernels.RayLanes, limit: jax.Array):
+        """``(hit, t_near)``, both ``(P, 8)``: the ray against the octants of internal
+        ``node`` (``(P,)``), octant ``j`` in column ``j``.
+
+        Per axis the four planes ``lo - m, mid - m, mid + m, hi + m`` are crossed at
+        four ``t``; octant bit 0 spans planes 0 and 2, bit 1 planes 1 and 3. NaN (a ray
+        lying exactly in a plane) makes that octant a miss; the octant on the plane's
+        other side, grown by the margin, contains the ray strictly.
+        """
+        cube = gather_rows(self.node_cube, node)
+        m = self.margin
+        size = cube[..., 3]
+        half = size * 0.5
+        axes = ((lanes.ox, lanes.inv_x), (lanes.oy, lanes.inv_y), (lanes.oz, lanes.inv_z))
+        t_near = lanes.tmin[:, None]
+        t_far = None
+        for a, (o, inv) in enumerate(axes):
+            lo = cube[..., a]
+            t0, t1, t2, t3 = ((plane - o) * inv for plane in
+                              (lo - m, lo + half - m, lo + half + m, lo + size + m))
+            upper = jnp.asarray(_OCTANTS[:, a] == 1)[None]  # (1, 8)
+            near = jnp.where(upper, jnp.minimum(t1, t3)[:, None], jnp.minimum(t0, t2)[:, None])
+            far = jnp.where(upper, jnp.maximum(t1, t3)[:, None], jnp.maximum(t0, t2)[:, None])
+            t_near = jnp.maximum(t_near, near)
+            t_far = far if t_far is None else jnp.minimum(t_far, far)
+        t_far = t_far * (1 + 2 * kernels.gamma(3, lanes.ox.dtype))
+        return t_near <= jnp.minimum(t_far, limit[:, None]), t_near
+
+    def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
+        """One iteration: test one triangle of the loaded leaf (if any) and, at the same
+        time, advance through the tree (expand an internal node into its octants the
+        ray meets, nearest first; or load a leaf once the previous one is done)."""
+        node, stack, stack_t, sp = st["node"], st["stack"], st["stack_t"], st["sp"]
+        row, row_end = st["row"], st["row_end"]
+        pending = row < row_end
+        tri_row = gather_rows(self.leaf_tris, jnp.minimum(row, self.leaf_tris.shape[0] - 1))
+        acc_state = test_triangles(self.triangles, lanes, tri_row, pending, acc, acc_state, kernel)
+        row = row + pending.astype(jnp.int32)
+        done = acc.done(acc_state)
+        limit = acc.limit(acc_state, lanes)
+
+        is_internal = (node >= 0) & (node != EMPTY)
+        is_leaf = node < 0
+        safe = jnp.where(is_internal, node, 0)
+        kids = gather_rows(self.node_children, safe)  # (P, 8)
+        hits, t_near = self._octant_entries(safe, lanes, limit)
+        ok = hits & (kids != EMPTY)
+        keys = jnp.where(ok, t_near, jnp.inf)
+        codes = jnp.where(ok, kids, EMPTY)
+        # Entry order of the octants. XLA's sort is never fused, so its operands are
+        # computed once per element; a rank count or sorting network written as
+        # elementwise ops got fused into its consumers and the octant slab tests
+        # re-evaluated 8-64 times over (1-7 ms a step instead of about 0.2).
+        octant = jnp.broadcast_to(jnp.arange(8, dtype=jnp.int32), keys.shape)
+        _, order = jax.lax.sort((keys, octant), dimension=1, num_keys=1)
+        rank = jnp.zeros_like(order).at[jnp.arange(node.shape[0])[:, None], order].set(octant)
+        count = jnp.sum(ok, axis=-1, dtype=jnp.int32)
+        descend = is_internal & (count > 0)
+        nearest = jnp.take_along_axis(codes, order[:, :1], axis=-1)[:, 0]
+        # Octants after the nearest go on the stack, farthest deepest: rank k lands at
+        # sp + count - 1 - k; the nearest and misses write out of range (dropped).
+        lane_ids = jnp.arange(node.shape[0])[:, None]
+        pos = jnp.where(descend[:, None] & (rank >= 1) & (rank < count[:, None]),
+                        (sp + count - 1)[:, None] - rank, self.stack_size)
+        stack = stack.at[lane_ids, pos].set(codes, mode="drop")
+        stack_t = stack_t.at[lane_ids, pos].set(keys, mode="drop")
+        sp = sp + jnp.where(descend, count - 1, 0)
+
+        load = is_leaf & (row >= row_end)
+        leaf = jnp.where(load, -1 - node, 0)
+        row = jnp.where(load, gather_rows(self.leaf_offsets, leaf), row)
+        row_end = jnp.where(load, gather_rows(self.leaf_offsets, leaf + 1), row_end)
+
+        node = jnp.where(descend, nearest, node)
+        # Pop after an internal node the ray leaves at once or a loaded leaf; entries
+        # the ray enters beyond the nearest hit so far are skipped (several per step).
+        want = (is_internal & ~descend) | load | (node == EMPTY)
+        node = jnp.where(want, EMPTY, node)
+        for _ in range(_POPS_PER_STEP):
+            take = want & (sp > 0)
+            top = jnp.maximum(sp - 1, 0)[:, None]
+            code = jnp.take_along_axis(stack, top, axis=-1)[:, 0]
+            t_top = jnp.take_along_axis(stack_t, top, axis=-1)[:, 0]
+            sp = sp - take.astype(jnp.int32)
+            use = take & (t_top <= limit)
+            node = jnp.where(use, code, node)
+            want = want & ~use
+        # A lane whose answer is final (any-hit) stops here.
+        node = jnp.where(done, EMPTY, node)
+        sp = jnp.where(done, 0, sp)
+        row_end = jnp.where(done, row, row_end)
+        return dict(node=node, stack=stack, stack_t=stack_t, sp=sp, row=row,
+                    row_end=row_end), acc_state
