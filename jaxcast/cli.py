@@ -67,6 +67,40 @@ class _Progress:
         self.stream.flush()
 
 
+def _mirror_ground(mesh, scale: float = 3.0):
+    """A square of two triangles just under ``mesh``, ``scale`` times its radius wide."""
+    import jaxcast as jc
+
+    lo, hi = mesh.bounds()
+    center = (lo + hi) / 2
+    half = scale * float(np.max(hi - lo))
+    y = lo[1] - 1e-3 * float(np.max(hi - lo))
+    x0, x1, z0, z1 = center[0] - half, center[0] + half, center[2] - half, center[2] + half
+    vertices = np.array([[x0, y, z0], [x1, y, z0], [x1, y, z1], [x0, y, z1]])
+    return jc.Mesh(vertices, np.array([[0, 2, 1], [0, 3, 2]]))
+
+
+def _lights(args, mesh, cam):
+    """``--light`` positions (default: one key light above and beside the camera)."""
+    import jaxcast as jc
+
+    lo, hi = mesh.bounds()
+    center = (lo + hi) / 2
+    positions = [np.asarray(p, np.float64) for p in (args.light or [])]
+    if not positions:
+        eye = np.asarray(cam.eye, np.float64)
+        up = np.asarray(cam.rotation, np.float64)[:, 1]
+        right = np.asarray(cam.rotation, np.float64)[:, 0]
+        span = np.linalg.norm(eye - center)
+        positions = [eye + 0.6 * span * up - 0.4 * span * right]
+    lights = []
+    for p in positions:
+        # Default intensity: irradiance about 0.7 at the scene centre (inverse square).
+        intensity = args.intensity if args.intensity is not None else 0.7 * float(np.sum((p - center) ** 2))
+        lights.append(jc.PointLight(p, intensity, shadows=args.shadows))
+    return lights
+
+
 def render(args: argparse.Namespace) -> int:
     import jax
     import jax.numpy as jnp
@@ -74,56 +108,84 @@ def render(args: argparse.Namespace) -> int:
 
     import jaxcast as jc
     from jaxcast.rays import make_rays
-    from jaxcast.render.shading import face_normals, shade, to_uint8
+    from jaxcast.render.effects import EFFECTS, render_rays
+    from jaxcast.render.shading import to_uint8
 
     _enable_compilation_cache()
     path = args.mesh or jc.geometry.default_scene_path()
     mesh = jc.load(path)
-    t0 = time.perf_counter()
-    bvh = jc.BVH.build(mesh, leaf_size=args.leaf_size)
-    build_s = time.perf_counter() - t0
     view = args.view or ((0.55, 0.35, 1.0) if args.mesh else BUILTIN_VIEW)
     cam = _frame(mesh, args.width, args.height, args.fov, tuple(view))
+    meshes, materials = [mesh], [jc.Material((0.85, 0.80, 0.72))]
+    if args.mirror:
+        meshes.append(_mirror_ground(mesh))
+        materials.append(jc.Material((0.5, 0.5, 0.5), mirror=0.6))
+    # Normals and depth need only primary visibility: a scene without effects.
+    shaded = args.mode == "shaded"
+    t0 = time.perf_counter()
+    scene = jc.Scene(meshes, materials=materials, leaf_size=args.leaf_size,
+                     lights=_lights(args, mesh, cam) if shaded else (),
+                     ambient_occlusion=args.ao if shaded else None,
+                     ambient=0.15 if shaded else None)
+    build_s = time.perf_counter() - t0
     rays = cam.rays()
     n = rays.count
-    # Equal tiles of at most TILE_RAYS rays (multiples of 4096), the last one padded.
+    # Equal tiles of at most TILE_RAYS rays (multiples of 4096), the last one padded
+    # with empty rays (tmin > tmax: they miss at once and spawn nothing).
     tiles = -(-n // TILE_RAYS)
     tile = min(-(-(-(-n // tiles)) // 4096) * 4096, TILE_RAYS)
 
-    @jax.jit
-    def cast(origins, directions):
-        hits = jc.closest_hit(bvh, make_rays(origins, directions), kernel=args.kernel)
-        return hits
-
     progress = _Progress(n, "render")
-    t_parts, prims = [], []
+    parts: list = []
+    counts = {e: 0 for e in EFFECTS}
+    seconds: dict = {}
     t1 = time.perf_counter()
     first_s = None
     for start in range(0, n, tile):
         o = rays.origins[start:start + tile]
         d = rays.directions[start:start + tile]
         k = o.shape[0]
+        live = jnp.arange(tile) < k
         if k < tile:  # pad the last tile: same shape, no recompile
             o = jnp.concatenate([o, jnp.broadcast_to(o[:1], (tile - k, 3))])
             d = jnp.concatenate([d, jnp.broadcast_to(d[:1], (tile - k, 3))])
-        h = jax.block_until_ready(cast(o, d))
-        t_parts.append(h.t[:k])
-        prims.append(h.prim[:k])
+        batch = make_rays(o, d, jnp.where(live, 0.0, 1.0), jnp.where(live, jnp.inf, 0.0))
+        color, depth, normal, _, stats = render_rays(scene, batch, profile=args.stats)
+        jax.block_until_ready(color)
+        parts.append((color[:k], depth[:k], normal[:k]))
+        for e in EFFECTS:
+            counts[e] += int(stats.rays[e])
+        counts["primary"] -= tile - k
+        for e, s in stats.seconds.items():
+            seconds[e] = seconds.get(e, 0.0) + s
         progress.update(min(start + tile, n))
         first_s = first_s if first_s is not None else time.perf_counter() - t1
     cast_s = time.perf_counter() - t1
-    t = jnp.concatenate(t_parts)
-    prim = jnp.concatenate(prims)
-    hits = jc.Hits(t=t, prim=prim, u=jnp.zeros_like(t), v=jnp.zeros_like(t))
-    rgb = shade(hits, rays.directions, face_normals(bvh), args.mode)
-    image = to_uint8(np.asarray(rgb).reshape(args.height, args.width, 3))
+    color, depth, normal = (jnp.concatenate(x) for x in zip(*parts))
+    hit = jnp.isfinite(depth)
+    if args.mode == "normals":
+        color = jnp.where(hit[:, None], 0.5 + 0.5 * normal, scene.background)
+    elif args.mode == "depth":
+        t = jnp.where(hit, depth, jnp.nan)
+        lo, hi = jnp.nanmin(t), jnp.nanmax(t)
+        x = jnp.clip((t - lo) / jnp.maximum(hi - lo, 1e-30), 0, 1)
+        color = jnp.where(hit[:, None], jnp.repeat((1 - 0.85 * x)[:, None], 3, axis=1),
+                          scene.background)
+    image = to_uint8(np.asarray(color).reshape(args.height, args.width, 3))
     out_dir = os.path.dirname(os.path.abspath(args.output))
     os.makedirs(out_dir, exist_ok=True)
     Image.fromarray(image).save(args.output)
-    hit_fraction = float(jnp.mean(prim >= 0))
-    print(f"{os.path.basename(path)}: {mesh.num_faces} triangles, BVH built in {build_s:.2f} s; "
-          f"{n} rays ({100 * hit_fraction:.1f}% hit) in {cast_s:.2f} s, of which the first "
-          f"tile of {tile} rays took {first_s:.2f} s including compilation -> {args.output}")
+    hit_fraction = float(jnp.mean(hit))
+    print(f"{os.path.basename(path)}: {mesh.num_faces} triangles, scene and BVH built in "
+          f"{build_s:.2f} s; {n} pixels ({100 * hit_fraction:.1f}% hit) in {cast_s:.2f} s, of "
+          f"which the first tile of {tile} rays took {first_s:.2f} s including compilation "
+          f"-> {args.output}")
+    if args.stats:
+        print(f"effects: {scene.effects}")
+        print("effect       rays traced    seconds (first tile includes compilation)")
+        for e in ("primary", "lights", "shadow", "ao", "reflection"):
+            rays_e = counts.get(e)
+            print(f"{e:<12} {'-' if rays_e is None else rays_e:>11}    {seconds.get(e, 0.0):8.3f}")
     return 0
 
 
@@ -141,11 +203,28 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--view", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="direction from the mesh centre to the camera (default 0.55 0.35 1)")
     r.add_argument("--leaf-size", type=int, default=4)
+    r.add_argument("--light", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
+                   help="point light position (repeatable; default: one key light near the camera)")
+    r.add_argument("--intensity", type=float, default=None,
+                   help="intensity of every light (default: 0.7 x its squared distance to the scene centre)")
+    r.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=True,
+                   help="trace shadow rays toward each light (default: on)")
+    r.add_argument("--ao", type=int, default=None, metavar="N",
+                   help="ambient occlusion with N rays per visible point (default: off)")
+    r.add_argument("--mirror", action="store_true", help="add a mirror ground plane under the mesh")
+    r.add_argument("--stats", action="store_true",
+                   help="print rays traced and time per effect")
     args = parser.parse_args(argv)
     if args.width < 1 or args.height < 1:
         parser.error("--width and --height must be positive")
     if not 0 < args.fov < 180:
         parser.error("--fov must lie in (0, 180)")
+    if args.ao is not None and args.ao < 1:
+        parser.error("--ao must be a positive number of samples")
+    if args.intensity is not None and not (np.isfinite(args.intensity) and args.intensity >= 0):
+        parser.error("--intensity must be a finite number >= 0")
+    if any(not np.all(np.isfinite(p)) for p in (args.light or [])):
+        parser.error("--light must be three finite numbers")
     if not args.output.lower().endswith(".png"):
         parser.error("--output must be a .png file")
     if args.mesh is not None and not os.path.exists(args.mesh):

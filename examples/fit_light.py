@@ -1,0 +1,94 @@
+"""Recover a point light's position from a target image by gradient descent.
+
+A box on a ground slab is rendered with a light at a known position (the target);
+starting from a wrong guess, Adam (written out below; optax would do the same) moves
+the light to minimize the mean squared difference between the rendered and the target
+image. ``jax.value_and_grad`` differentiates through ``jc.render``: the gradient flows
+through the Lambert term (direction and inverse-square distance to the light); shadow
+visibility is boolean and contributes no gradient (see ``jaxcast.render.effects``).
+
+    python examples/fit_light.py                      # 48 x 48, 300 steps, about a minute
+    python examples/fit_light.py --steps 20 --size 32 --out /tmp/fit
+
+Writes ``before.png``, ``after.png`` and ``target.png`` to ``--out`` (default: the
+current directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import trimesh
+from PIL import Image
+
+import jaxcast as jc
+from jaxcast.render.shading import to_uint8
+
+
+def make_scene() -> jc.Scene:
+    ground = trimesh.creation.box((5.0, 0.2, 5.0))
+    ground.apply_translation((0, -0.1, 0))
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    box.apply_translation((0, 0.5, 0))
+    return jc.Scene([ground, box], materials=[jc.Material((0.7, 0.7, 0.7)),
+                                              jc.Material((0.9, 0.4, 0.2))])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", type=int, default=48, help="image width = height")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--lr", type=float, default=0.15, help="initial Adam step size (decays 10x over the run)")
+    parser.add_argument("--out", default=".", help="folder for the PNGs")
+    args = parser.parse_args(argv)
+
+    scene = make_scene()
+    cam = jc.Camera.look_at((2.5, 3.0, 4.0), (0.0, 0.4, 0.0), fov_deg=45.0,
+                            width=args.size, height=args.size)
+    intensity = 20.0
+    true_position = jnp.asarray([1.5, 3.5, 1.0])
+    guess = jnp.asarray([-1.5, 2.0, -1.0])
+
+    def image_with_light(position):
+        lit = scene.replace(lights=[jc.PointLight(position, intensity, shadows=True)])
+        return jc.render(lit, cam).image
+
+    target = jax.jit(image_with_light)(true_position)
+
+    def loss(position):
+        return jnp.mean((image_with_light(position) - target) ** 2)
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    os.makedirs(args.out, exist_ok=True)
+    save = lambda name, img: Image.fromarray(to_uint8(np.asarray(img))).resize(  # noqa: E731
+        (4 * args.size, 4 * args.size), Image.NEAREST).save(os.path.join(args.out, name))
+    save("target.png", target)
+    save("before.png", image_with_light(guess))
+
+    # Adam (Kingma and Ba 2015), by hand.
+    b1, b2, eps = 0.9, 0.999, 1e-8
+    m = v = jnp.zeros(3)
+    position = guess
+    t0 = time.perf_counter()
+    for step in range(1, args.steps + 1):
+        value, g = value_and_grad(position)
+        m = b1 * m + (1 - b1) * g
+        v = b2 * v + (1 - b2) * g * g
+        lr = args.lr * 0.1 ** ((step - 1) / args.steps)  # decay: settle instead of orbiting
+        position = position - lr * (m / (1 - b1 ** step)) / (jnp.sqrt(v / (1 - b2 ** step)) + eps)
+        error = float(jnp.linalg.norm(position - true_position))
+        print(f"step {step:3d}  loss {float(value):.3e}  light {np.round(np.asarray(position), 3)}"
+              f"  |error| {error:.3f}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+    save("after.png", image_with_light(position))
+    print(f"true light {np.asarray(true_position)}, recovered {np.round(np.asarray(position), 3)}; "
+          f"PNGs in {os.path.abspath(args.out)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

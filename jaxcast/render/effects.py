@@ -1,0 +1,423 @@
+"""``jaxcast.render``: a ray-cast renderer whose compiled program holds only the effects
+the scene calls for, and which is differentiable.
+
+Passes, each present only when the scene's static structure asks for it (Python
+decides while tracing, so an absent effect is not in the program at all, not masked):
+
+=============  =======================================  ==========================
+effect         present when                             rays traced
+=============  =======================================  ==========================
+primary        always                                   one per pixel
+lights         ``len(scene.lights) > 0``                none (Lambert per light)
+shadow         per light with ``shadows=True``          one any-hit per visible point
+ao             ``ambient_occlusion=N``                  N any-hit per visible point
+reflection     some material built with ``mirror > 0``  one per pixel seeing a mirror,
+                                                        per bounce (compacted)
+=============  =======================================  ==========================
+
+Colour of a visible point with albedo ``a``, unit normal ``n`` facing the ray::
+
+    diffuse = a * (ambient * ao + sum_lights I * max(0, n.l) / r**2 * visible)
+    colour  = (1 - mirror) * diffuse + mirror * colour(reflected ray)
+
+``ao`` is the fraction of AO rays (cosine-distributed about ``n``, up to
+``scene.ao_distance``) that escape; it multiplies only the ambient term. Reflected hits
+are shaded with lights, shadows and ambient, without AO (AO is a primary-only effect);
+at the last bounce a mirror is shaded as if diffuse. Rays that hit nothing get
+``scene.background``. The image is linear RGB, not clipped (clipping would cut
+gradients); :func:`jaxcast.render.shading.to_uint8` clips and encodes for PNG.
+
+**Compaction of mirror rays.** Reflection rays are gathered from the pixels whose
+material has ``mirror > 0`` into a batch of ``capacity`` rays, traced, and scattered
+back, so traversal work follows the number of mirror pixels. ``capacity`` is a static
+shape, which needs a host decision: when ``render`` runs eagerly (the count is
+concrete) it reads the count and rounds it up to a power of two (at least 64, at most
+the pixel count; no pass at all when the count is 0), so a few shapes are compiled
+once each. Under ``jax.jit``/``grad`` the count is a tracer: ``capacity`` is then
+``mirror_capacity`` if given, else every pixel; unused slots hold empty rays that
+finish at the first traversal step. Pixels beyond a too small ``mirror_capacity``
+are shaded as diffuse. Scenes without mirror materials make no host decision at all:
+``jax.jit(render)`` and ``jax.make_jaxpr`` trace them end to end.
+
+**Gradients** flow to light positions and intensities, albedo, mirror weights,
+background, ambient, camera pose (``cam.eye``, ``cam.rotation``, ``cam.fov_deg``) and
+vertices (:meth:`Scene.refit`), through the smooth hit attributes of
+:func:`jaxcast.closest_hit` and of the reflected rays (:func:`jaxcast.spawn` keeps the
+hit point's gradient). Not differentiated: which triangle a ray hits (silhouettes,
+edges between faces with different normals or materials: the image jumps there and
+the gradient ignores the jump), shadow and AO visibility (any-hit answers are boolean:
+shadow boundaries are not differentiated, and moving an occluder gives no gradient
+through the shadow it casts), and ``max(0, n.l)`` at the terminator (subgradient 0).
+Away from those the image is smooth and gradients match finite differences.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..query import Hits, closest_hit, any_hit
+from ..rays import Camera, Rays
+from ..spawn import spawn
+from .scene import Scene
+
+__all__ = ["render", "render_rays", "RenderResult", "RenderStats", "EFFECTS"]
+
+EFFECTS = ("primary", "shadow", "ao", "reflection")
+MIN_MIRROR_CAPACITY = 64
+# Shadow rays run toward the light up to t = 1 (direction = light - point); stop just
+# short so a light placed on a surface does not shadow itself.
+SHADOW_TMAX = 1 - 1e-4
+
+
+class RenderStats(NamedTuple):
+    """What a render traced.
+
+    Attributes:
+      rays: rays traced per effect (``primary, shadow, ao, reflection``): Python ints when
+        rendered eagerly, int32 scalars under ``jit``. Rays from points that see nothing
+        (or padding slots) are not counted.
+      slots: ray slots allocated per effect (known while tracing; like every output, int32
+        arrays when returned from ``jit``): above ``rays`` where batches keep a fixed
+        shape (points that see nothing, compaction padding), which costs about one
+        traversal step per empty slot.
+      seconds: wall time per effect (``primary, lights, shadow, ao, reflection``), only
+        with ``render(..., profile=True)`` outside ``jit``; else empty.
+    """
+
+    rays: dict
+    slots: dict
+    seconds: dict
+
+
+class RenderResult(NamedTuple):
+    """Output of :func:`render` for an ``H x W`` camera.
+
+    Attributes:
+      image: ``(H, W, 3)`` linear RGB.
+      depth: ``(H, W)`` distance from the eye to the visible point; ``inf`` where the ray
+        misses.
+      normal: ``(H, W, 3)`` unit geometric normal of the visible face, turned toward the
+        camera; 0 where the ray misses.
+      albedo: ``(H, W, 3)`` material albedo of the visible point; the background colour
+        where the ray misses.
+      stats: :class:`RenderStats`.
+    """
+
+    image: jax.Array
+    depth: jax.Array
+    normal: jax.Array
+    albedo: jax.Array
+    stats: RenderStats
+
+
+class Surface(NamedTuple):
+    """Visible points of a batch of rays, ``(K,)`` / ``(K, 3)`` arrays."""
+
+    hit: jax.Array
+    point: jax.Array
+    normal: jax.Array  # unit, facing the incoming ray
+    albedo: jax.Array
+    mirror: jax.Array
+    direction: jax.Array  # the incoming ray's direction
+
+
+def _concrete(x: Any):
+    """``x`` as NumPy if its value is known now (eager, not traced), else ``None``."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(x)
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return None
+
+
+class _Recorder:
+    """Ray counts and (optionally) times per effect."""
+
+    def __init__(self, profile: bool):
+        self.profile = profile
+        self.rays = {e: 0 for e in EFFECTS}
+        self.slots = {e: 0 for e in EFFECTS}
+        self.seconds: dict[str, float] = {}
+
+    def count(self, effect: str, traced: jax.Array, slots: int) -> None:
+        self.rays[effect] = self.rays[effect] + traced
+        self.slots[effect] += int(slots)
+
+    @contextlib.contextmanager
+    def timed(self, effect: str, outputs: list):
+        """Times the block when profiling; the block appends what it computed to
+        ``outputs`` so the wait covers the work (JAX dispatches asynchronously)."""
+        if not self.profile:
+            yield
+            return
+        start = time.perf_counter()
+        yield
+        jax.block_until_ready(outputs)
+        self.seconds[effect] = self.seconds.get(effect, 0.0) + time.perf_counter() - start
+
+
+# --- passes (each jitted on its own so that an eager render compiles small programs and
+# can be timed per effect; under an outer jit they simply inline) ----------------------
+def _safe_normalize(v: jax.Array) -> jax.Array:
+    # sqrt of a clamped square: no NaN gradient for zero-area triangles.
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    return v * jax.lax.rsqrt(jnp.maximum(sq, jnp.finfo(v.dtype).tiny))
+
+
+@jax.jit
+def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
+    hit = hits.prim >= 0
+    face = jnp.where(hit, hits.prim, 0)
+    coords = scene.bvh.triangles.coords[scene.face_row[face]]
+    dtype = jnp.result_type(coords.dtype, rays.origins.dtype)
+    coords = coords.astype(dtype)
+    v0, v1, v2 = coords[:, 0:3], coords[:, 3:6], coords[:, 6:9]
+    n = _safe_normalize(jnp.cross(v1 - v0, v2 - v0))
+    d = rays.directions.astype(dtype)
+    n = jnp.where(jnp.sum(n * d, axis=-1, keepdims=True) > 0, -n, n)  # two-sided
+    t = jnp.where(hit, hits.t, 0).astype(dtype)  # no inf * 0 in values or gradients
+    point = rays.origins.astype(dtype) + t[:, None] * d
+    material = scene.face_material[face]
+    albedo = jnp.stack([m.albedo for m in scene.materials]).astype(dtype)[material]
+    mirror = jnp.stack([m.mirror for m in scene.materials]).astype(dtype)[material]
+    zero = jnp.zeros_like(mirror)
+    return Surface(hit=hit, point=point, normal=jnp.where(hit[:, None], n, 0), albedo=albedo,
+                   mirror=jnp.where(hit, mirror, zero), direction=d)
+
+
+@jax.jit
+def _irradiance(scene: Scene, surface: Surface) -> jax.Array:
+    """``(L, K)`` unshadowed Lambert irradiance of each light at each point."""
+    out = []
+    for light in scene.lights:
+        to_light = light.position.astype(surface.point.dtype) - surface.point
+        r2 = jnp.maximum(jnp.sum(to_light * to_light, axis=-1), jnp.finfo(to_light.dtype).tiny)
+        cos = jnp.sum(surface.normal * to_light, axis=-1) * jax.lax.rsqrt(r2)
+        out.append(light.intensity * jnp.maximum(cos, 0) / r2)
+    return jnp.stack(out)
+
+
+@functools.partial(jax.jit, static_argnames=("light_index",))
+def _shadow(scene: Scene, rays: Rays, hits: Hits, surface: Surface, light_index: int) -> jax.Array:
+    """``(K,)`` bool: nothing lies between each point and light ``light_index``."""
+    light = scene.lights[light_index]
+    # Toward the light, unnormalized: t = 1 is the light. Misses come back empty rays.
+    to_light = jax.lax.stop_gradient(light.position.astype(surface.point.dtype) - surface.point)
+    shadow_rays = spawn(rays, hits, jnp.where(surface.hit[:, None], to_light, 1), scene.bvh,
+                        tmax=SHADOW_TMAX)
+    return ~any_hit(scene.bvh, shadow_rays)
+
+
+def _frames(n: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Two unit tangents completing ``n`` ``(K, 3)`` to an orthonormal frame."""
+    helper = jnp.where((jnp.abs(n[:, 0]) < 0.9)[:, None], jnp.asarray([1.0, 0, 0], n.dtype),
+                       jnp.asarray([0, 1.0, 0], n.dtype))
+    t = _safe_normalize(jnp.cross(helper, n))
+    return t, jnp.cross(n, t)
+
+
+@jax.jit
+def _ambient_occlusion(scene: Scene, rays: Rays, hits: Hits, surface: Surface) -> jax.Array:
+    """``(K,)`` fraction of cosine-distributed AO rays that escape within ``ao_distance``."""
+    samples = scene.ambient_occlusion
+    k = surface.point.shape[0]
+    n = jax.lax.stop_gradient(jnp.where(surface.hit[:, None], surface.normal,
+                                        jnp.asarray([0, 0, 1.0], surface.normal.dtype)))
+    tangent, bitangent = _frames(n)
+    # A fixed pattern per scene (ao_seed): renders are reproducible and finite
+    # differences see the same samples.
+    xi = jax.random.uniform(jax.random.PRNGKey(scene.ao_seed), (k, samples, 2), n.dtype)
+    r, phi = jnp.sqrt(xi[..., 0]), 2 * jnp.pi * xi[..., 1]
+    z = jnp.sqrt(jnp.maximum(1 - xi[..., 0], 0))
+    local = (r * jnp.cos(phi), r * jnp.sin(phi), z)
+    dirs = (local[0][..., None] * tangent[:, None] + local[1][..., None] * bitangent[:, None]
+            + local[2][..., None] * n[:, None]).reshape(k * samples, 3)
+    rep = lambda x: jnp.repeat(x, samples, axis=0)  # noqa: E731
+    ao_rays = spawn(jax.tree_util.tree_map(rep, rays), jax.tree_util.tree_map(rep, hits), dirs,
+                    scene.bvh, tmax=scene.ao_distance)
+    blocked = any_hit(scene.bvh, ao_rays).reshape(k, samples)
+    return 1 - jnp.mean(blocked.astype(n.dtype), axis=-1)
+
+
+@jax.jit
+def _diffuse(scene: Scene, surface: Surface, irradiance: jax.Array | None,
+             visible: jax.Array | None, ao: jax.Array | None) -> jax.Array:
+    """``(K, 3)``: Lambert colour, background where nothing is hit."""
+    dtype = surface.point.dtype
+    ambient = scene.ambient if scene.ambient is not None else (0.1 if scene.lights else 1.0)
+    light = jnp.full(surface.hit.shape, ambient, dtype)
+    if ao is not None:
+        light = light * ao
+    if irradiance is not None:
+        if visible is not None:
+            irradiance = irradiance * visible.astype(dtype)
+        light = light + jnp.sum(irradiance, axis=0)
+    color = surface.albedo * light[:, None]
+    return jnp.where(surface.hit[:, None], color, scene.background.astype(dtype))
+
+
+@jax.jit
+def _reflect(scene: Scene, rays: Rays, hits: Hits, surface: Surface, index: jax.Array):
+    """Reflection rays of the points ``index`` (``(C,)``; ``>= K`` marks an unused slot)
+    and their closest hits."""
+    k = surface.point.shape[0]
+    valid = index < k
+    safe = jnp.minimum(index, k - 1)
+    take = lambda x: x[safe]  # noqa: E731
+    sub_rays = jax.tree_util.tree_map(take, rays)
+    sub_hits = jax.tree_util.tree_map(take, hits)
+    sub_hits = sub_hits._replace(prim=jnp.where(valid, sub_hits.prim, -1))  # unused: empty ray
+    d, n = surface.direction[safe], surface.normal[safe]
+    reflected = d - 2 * jnp.sum(d * n, axis=-1, keepdims=True) * n
+    reflected = jnp.where(valid[:, None], reflected, 1)
+    new_rays = spawn(sub_rays, sub_hits, reflected, scene.bvh)
+    return new_rays, closest_hit(scene.bvh, new_rays)
+
+
+def _mirror_capacity(mask: jax.Array, mirror_capacity: int | None) -> int | None:
+    """Static size of the reflection batch (see the module docstring); ``None``: skip."""
+    k = int(mask.shape[0])
+    known = _concrete(mask)
+    if known is None:
+        return min(int(mirror_capacity), k) if mirror_capacity is not None else k
+    count = int(known.sum())
+    if count == 0:
+        return None
+    size = max(MIN_MIRROR_CAPACITY, 1 << (count - 1).bit_length())
+    return min(size, k)
+
+
+def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: bool,
+           rec: _Recorder, mirror_capacity: int | None):
+    """``(K, 3)`` colour of rays with closest ``hits``, and their :class:`Surface`."""
+    out: list = []
+    with rec.timed("primary" if primary else "reflection", out):
+        surface = _surface(scene, rays, hits)
+        out.append(surface)
+    k = surface.hit.shape[0]
+    visible_points = jnp.sum(surface.hit, dtype=jnp.int32)
+
+    irradiance = visible = ao = None
+    if scene.lights:
+        with rec.timed("lights", out):
+            irradiance = _irradiance(scene, surface)
+            out.append(irradiance)
+        shadowing = [i for i, light in enumerate(scene.lights) if light.shadows]
+        if shadowing:
+            with rec.timed("shadow", out):
+                rows = [jnp.ones((k,), bool)] * len(scene.lights)
+                for i in shadowing:
+                    rows[i] = _shadow(scene, rays, hits, surface, light_index=i)
+                    rec.count("shadow", visible_points, k)
+                visible = jnp.stack(rows)
+                out.append(visible)
+    if primary and scene.ambient_occlusion:
+        with rec.timed("ao", out):
+            ao = _ambient_occlusion(scene, rays, hits, surface)
+            out.append(ao)
+        rec.count("ao", visible_points * scene.ambient_occlusion, k * scene.ambient_occlusion)
+    with rec.timed("lights" if scene.lights else "primary", out):
+        color = _diffuse(scene, surface, irradiance, visible, ao)
+        out.append(color)
+
+    if scene.has_mirrors and bounces_left > 0:
+        mask = surface.hit & (surface.mirror > 0)
+        capacity = _mirror_capacity(mask, mirror_capacity)
+        if capacity is not None:
+            refl_out: list = []
+            with rec.timed("reflection", refl_out):
+                index = jnp.nonzero(mask, size=capacity, fill_value=k)[0]
+                new_rays, new_hits = _reflect(scene, rays, hits, surface, index)
+                refl_out.append(new_hits)
+            rec.count("reflection", jnp.sum(index < k, dtype=jnp.int32), capacity)
+            reflected, _ = _shade(scene, new_rays, new_hits, bounces_left - 1, False, rec,
+                                  mirror_capacity)
+            gathered = jnp.zeros_like(color).at[index].set(reflected, mode="drop")
+            traced = jnp.zeros((k,), bool).at[index].set(True, mode="drop")
+            m = jnp.where(traced, surface.mirror, 0)[:, None]
+            color = (1 - m) * color + m * gathered
+    return color, surface
+
+
+def _check_scene(scene: Any) -> None:
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a jaxcast.Scene, got {type(scene).__name__}")
+
+
+def _finish_counts(rec: _Recorder) -> dict:
+    known = {e: _concrete(v) for e, v in rec.rays.items()}
+    if all(v is not None for v in known.values()):
+        return {e: int(v) for e, v in known.items()}
+    return {e: jnp.asarray(v, jnp.int32) for e, v in rec.rays.items()}
+
+
+def render_rays(scene: Scene, rays: Rays, *, profile: bool = False,
+                mirror_capacity: int | None = None):
+    """Render arbitrary rays: ``(color (N, 3), depth (N,), normal (N, 3), albedo (N, 3),
+    stats)``. :func:`render` is this for one camera; the command line renders tiles."""
+    _check_scene(scene)
+    if not isinstance(rays, Rays):
+        raise ValueError(f"rays must be a jaxcast.Rays, got {type(rays).__name__}")
+    if mirror_capacity is not None and (isinstance(mirror_capacity, bool) or not isinstance(
+            mirror_capacity, (int, np.integer)) or mirror_capacity < 1):
+        raise ValueError(f"mirror_capacity must be None or a positive integer, got {mirror_capacity!r}")
+    rec = _Recorder(profile)
+    out: list = []
+    with rec.timed("primary", out):
+        hits = closest_hit(scene.bvh, rays)
+        out.append(hits)
+    rec.count("primary", rays.count, rays.count)
+    color, surface = _shade(scene, rays, hits, scene.max_bounces, True, rec, mirror_capacity)
+    depth = jnp.where(surface.hit, hits.t, jnp.inf)
+    albedo = jnp.where(surface.hit[:, None], surface.albedo,
+                       scene.background.astype(surface.albedo.dtype))
+    stats = RenderStats(rays=_finish_counts(rec), slots=dict(rec.slots), seconds=rec.seconds)
+    return color, depth, surface.normal, albedo, stats
+
+
+def render(scene: Scene, cam: Camera, *, profile: bool = False,
+           mirror_capacity: int | None = None) -> RenderResult:
+    """Render ``scene`` through camera ``cam`` (``H = cam.height``, ``W = cam.width``).
+
+    Args:
+      scene: a :class:`jaxcast.Scene`; its static structure decides the passes.
+      cam: a :class:`jaxcast.Camera`.
+      profile: record wall time per effect in ``stats.seconds`` (blocks after each pass;
+        only outside ``jit``).
+      mirror_capacity: static size of the reflection batch under ``jit``/``grad``
+        (default: every pixel); ignored when rendering eagerly, where the batch is sized
+        from the actual count. See the module docstring on compaction.
+
+    Returns:
+      :class:`RenderResult`: ``image (H, W, 3)``, ``depth (H, W)``, ``normal (H, W, 3)``,
+      ``albedo (H, W, 3)``, ``stats`` (rays traced per effect in ``stats.rays``).
+
+    Jittable (``jax.jit(lambda s, c: jc.render(s, c).image)``) and differentiable; see
+    the module docstring for what the gradient ignores. Bad input raises ``ValueError``
+    naming the argument (zero-size images and ``fov_deg`` outside (0, 180) are rejected
+    by :meth:`jaxcast.Camera.look_at`; ``render`` re-checks a camera built otherwise).
+    """
+    _check_scene(scene)
+    if not isinstance(cam, Camera):
+        raise ValueError(f"cam must be a jaxcast.Camera, got {type(cam).__name__}")
+    for name in ("width", "height"):
+        size = getattr(cam, name)
+        if not isinstance(size, (int, np.integer)) or size < 1:
+            raise ValueError(f"cam.{name} must be a positive integer, got {size!r}")
+    fov = _concrete(cam.fov_deg)
+    if fov is not None and not (0 < float(fov) < 180):
+        raise ValueError(f"cam.fov_deg must lie in (0, 180), got {float(fov)!r}")
+    h, w = cam.height, cam.width
+    color, depth, normal, albedo, stats = render_rays(
+        scene, cam.rays(), profile=profile, mirror_capacity=mirror_capacity)
+    return RenderResult(image=color.reshape(h, w, 3), depth=depth.reshape(h, w),
+                        normal=normal.reshape(h, w, 3), albedo=albedo.reshape(h, w, 3),
+                        stats=stats)
