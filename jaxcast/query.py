@@ -209,6 +209,58 @@ def _any_hit(accel, rays: Rays, kernel: str, pool_size: int) -> jax.Array:
     return _trace(accel, _ray_table(accel, rays), AnyAccumulator(), kernel, pool_size)
 
 
+def _ray_axis_sharding(rays: Rays):
+    """``(mesh, axis)`` when the rays are concrete arrays split over several devices
+    along the ray axis by a ``NamedSharding`` (and evenly divisible), else None."""
+    sharding = getattr(rays.origins, "sharding", None)
+    if not isinstance(sharding, jax.sharding.NamedSharding) or len(sharding.device_set) < 2:
+        return None
+    spec = tuple(sharding.spec) + (None,) * 2
+    axis = spec[0]
+    if axis is None or any(a is not None for a in spec[1:2]):
+        return None
+    names = axis if isinstance(axis, tuple) else (axis,)
+    shards = int(np.prod([sharding.mesh.shape[a] for a in names]))
+    if shards < 2 or rays.count % shards:
+        return None
+    return sharding.mesh, axis
+
+
+def _dispatch(impl, accel: Any, rays: Rays, **static) -> Any:
+    """Run a query, per device when the rays are sharded along the ray axis.
+
+    Sharded rays run under ``shard_map``: each device traverses its own rays with the
+    accelerator replicated, and results come back sharded the same way. Anything else
+    (one device, or values inside a caller's ``jit``) runs as one program.
+    """
+    split = _ray_axis_sharding(rays)
+    if split is None:
+        return impl(accel, rays, **static)
+    mesh, axis = split
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    fn = _sharded_query(impl, mesh, axis, tuple(sorted(static.items())))
+    return fn(jax.device_put(accel, replicated), rays)
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded_query(impl, mesh, axis, static: tuple):
+    """One jitted ``shard_map`` of a query per (query, mesh, axis, static arguments)."""
+    P = jax.sharding.PartitionSpec
+    kwargs = dict(static)
+
+    def per_device(accel, rays):
+        return impl(accel, rays, **kwargs)
+
+    def run(accel, rays):
+        return jax.shard_map(
+            per_device, mesh=mesh,
+            in_specs=(jax.tree_util.tree_map(lambda _: P(), accel),
+                      jax.tree_util.tree_map(lambda _: P(axis), rays)),
+            out_specs=P(axis), check_vma=False)(accel, rays)
+
+    return jax.jit(run)
+
+
 def closest_hit(accel: Any, rays: Rays, kernel: str = "watertight", *,
                 pool_size: int = DEFAULT_POOL_SIZE) -> Hits:
     """The nearest hit of each ray in ``[tmin, tmax]``.
@@ -228,7 +280,7 @@ def closest_hit(accel: Any, rays: Rays, kernel: str = "watertight", *,
     that is NaN inside ``jit`` (where it cannot be validated) misses.
     """
     _check(accel, rays, kernel, pool_size)
-    return _closest_hit(accel, rays, kernel=kernel, pool_size=int(pool_size))
+    return _dispatch(_closest_hit, accel, rays, kernel=kernel, pool_size=int(pool_size))
 
 
 def any_hit(accel: Any, rays: Rays, kernel: str = "watertight", *,
@@ -239,7 +291,7 @@ def any_hit(accel: Any, rays: Rays, kernel: str = "watertight", *,
     :func:`closest_hit`.
     """
     _check(accel, rays, kernel, pool_size)
-    return _any_hit(accel, rays, kernel=kernel, pool_size=int(pool_size))
+    return _dispatch(_any_hit, accel, rays, kernel=kernel, pool_size=int(pool_size))
 
 
 # --- multi-hit and inside/outside queries (issue 6) -----------------------------------
@@ -420,7 +472,8 @@ def all_hits(accel: Any, rays: Rays, max_hits: int = 8, kernel: str = "watertigh
     max_hits = _check_max_hits(max_hits)
     if rays.count == 0:
         return _empty_hits(jnp.result_type(rays.dtype, accel.triangles.coords.dtype), max_hits)
-    return _all_hits(accel, rays, max_hits=max_hits, kernel=kernel, pool_size=int(pool_size))
+    return _dispatch(_all_hits, accel, rays, max_hits=max_hits, kernel=kernel,
+                     pool_size=int(pool_size))
 
 
 def count_hits(accel: Any, rays: Rays, max_hits: int = 32, kernel: str = "watertight", *,
