@@ -225,3 +225,208 @@ def test_one_ray_alone_equals_the_same_ray_in_a_batch(fandisk_bvh, fandisk_rays)
     small_pool = jc.closest_hit(fandisk_bvh, jc.Rays(o, d), pool_size=100)
     np.testing.assert_array_equal(np.asarray(small_pool.prim), np.asarray(batch.prim))
     np.testing.assert_array_equal(np.asarray(small_pool.t), np.asarray(batch.t))
+
+
+# --- issue 5: the hard-case suite, property-based where it fits ------------------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+_PROPERTY = settings(max_examples=15, deadline=None, derandomize=True,
+                     suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                            HealthCheck.too_slow])
+
+
+@pytest.fixture(scope="module")
+def icosphere():
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    return tm, jc.BVH.build(jc.Mesh.from_trimesh(tm))
+
+
+@_PROPERTY
+@given(seed=st.integers(0, 2**31 - 1), at_vertex=st.booleans())
+def test_rays_through_vertices_and_edges_count_each_crossing_once(icosphere, seed, at_vertex):
+    """Duplicate hits (trimesh's engine reports one crossing several times where a ray
+    passes a shared vertex or edge): a line through a convex closed mesh crosses it
+    exactly twice, whatever vertex or edge it is aimed through."""
+    tm, bvh = icosphere
+    rng = np.random.default_rng(seed)
+    n = 64
+    if at_vertex:
+        targets = tm.vertices[rng.integers(0, len(tm.vertices), n)]
+    else:
+        targets = tm.vertices[tm.edges_unique[rng.integers(0, len(tm.edges_unique), n)]].mean(1)
+    o = rng.normal(size=(n, 3))
+    o = 3 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = (targets - o).astype(np.float32)
+    hits = jc.all_hits(bvh, jc.Rays(o.astype(np.float32), d), max_hits=4)
+    count = np.asarray(hits.hit).sum(1)
+    # A ray that only grazes the sphere at the aimed vertex or edge (tangent: the aim
+    # point is the silhouette) may enter and leave there (two) or miss; it never counts 1
+    # or 3. Every other ray crosses exactly twice.
+    assert set(np.unique(count)) <= {0, 2}
+    center_dist = np.linalg.norm(np.cross(o, d), axis=1) / np.linalg.norm(d, axis=1)
+    assert np.all(count[center_dist < 0.9] == 2)
+
+
+@pytest.mark.parametrize("length", [
+    2.0,
+    pytest.param(200.0, marks=pytest.mark.xfail(strict=True, reason=(
+        "kernels.py: the watertight test's t = sum(edge_i * z_i) / det cancels for slivers "
+        "spanning a depth range >> the hit distance (z_i = +-100 around a hit at 0.12): "
+        "1% error in the edge functions makes t negative and the hit is rejected; "
+        "fix: t from the plane, n.(v0 - o) / n.d, once the edge test says inside"))),
+])
+def test_needle_and_sliver_triangles_close_a_surface_without_leaks(length):
+    """Needles and slivers make Moller-Trumbore's u, v ill-conditioned; the watertight
+    test still never lets a ray through their shared edges or vertices: a thin
+    cylinder (radius 0.01) made of 2000 slivers of aspect ratio ``length / 6e-5`` (3e4
+    passes; 3e6 leaks 1 ray in 8002, see the xfail), rays from its axis at every vertex
+    and edge midpoint."""
+    k = 1000
+    a = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    ring = np.stack([np.cos(a), np.sin(a)], 1) * 0.01
+    v = np.concatenate([np.c_[ring, np.zeros(k)], np.c_[ring, np.full(k, length)],
+                        [[0, 0, 0], [0, 0, length]]])
+    i = np.arange(k)
+    j = (i + 1) % k
+    faces = np.concatenate([np.c_[i, j, k + j], np.c_[i, k + j, k + i],  # side slivers
+                            np.c_[np.full(k, 2 * k), j, i], np.c_[np.full(k, 2 * k + 1), k + i, k + j]])
+    tm = trimesh.Trimesh(v, faces, process=False)
+    assert tm.is_watertight
+    bvh = jc.BVH.build(jc.Mesh(v, faces))
+    rng = np.random.default_rng(1)
+    targets = np.concatenate([v, v[tm.edges_unique].mean(1)])
+    o = np.c_[np.zeros((len(targets), 2)), rng.uniform(1, length - 1, len(targets))]
+    rays = jc.Rays(o.astype(np.float32), (targets - o).astype(np.float32))
+    assert np.all(np.asarray(jc.any_hit(bvh, rays, kernel="watertight")))
+    # And single needles: hits inside them agree with float64 where the answer is clear.
+    needle = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1e-4, 0]])
+    nb = jc.BVH.build(jc.Mesh(needle, [[0, 1, 2]]))
+    xy = np.c_[rng.uniform(0, 1, 4096), rng.uniform(-1e-4, 2e-4, 4096)]
+    d = np.tile(np.float32([0.01, -0.003, -1]), (4096, 1))
+    o = (np.c_[xy, np.zeros(4096)] - d).astype(np.float32)  # lands on xy at z = 0
+    ref = brute_force(needle, [[0, 1, 2]], o, d)
+    grow = brute_force(needle, [[0, 1, 2]], o, d, edge_tolerance=1e-3)
+    shrink = brute_force(needle, [[0, 1, 2]], o, d, edge_tolerance=-1e-3)
+    clear = np.isfinite(grow[0]) == np.isfinite(shrink[0])
+    for kernel in ("watertight", "moller"):
+        h = jc.closest_hit(nb, jc.Rays(o, d), kernel=kernel)
+        np.testing.assert_array_equal((np.asarray(h.prim) >= 0)[clear], np.isfinite(ref[0])[clear])
+        assert np.isfinite(ref[0][clear]).sum() > 100
+
+
+def _clear_hits_vs_float64(vertices, faces, o, d, tol=1e-3):
+    ref = brute_force(vertices, faces, o, d)
+    grow = brute_force(vertices, faces, o, d, edge_tolerance=tol)
+    shrink = brute_force(vertices, faces, o, d, edge_tolerance=-tol)
+    return ref, (ref[1] >= 0) & (grow[1] == ref[1]) & (shrink[1] == ref[1])
+
+
+def _rotation(q):
+    q = np.asarray(q, float)
+    q = q / np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@pytest.fixture(scope="module")
+def rigid_probe():
+    """A closed mesh (icosphere, 1280 faces) and rays whose answer is clear (survives
+    growing and shrinking every triangle by 1e-3), with their float64 answers."""
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    rng = np.random.default_rng(21)
+    u = rng.normal(size=(256, 3))
+    o = 3 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    d = rng.normal(size=(256, 3)) * 0.8 - o
+    ref, sure = _clear_hits_vs_float64(tm.vertices, tm.faces, o, d)
+    sure |= ref[1] < 0
+    return tm, o[sure], d[sure], ref[0][sure], ref[1][sure]
+
+
+@_PROPERTY
+@given(q=st.tuples(*[st.floats(-1, 1)] * 4).filter(lambda q: np.linalg.norm(q) > 0.1),
+       shift=st.tuples(*[st.floats(-100, 100)] * 3))
+def test_random_rigid_transforms_give_the_same_hits(rigid_probe, q, shift):
+    """Rotating and moving mesh and rays together (in float64, then rounded to float32)
+    changes no clear answer: which triangle, and t within float32 rounding."""
+    tm, o, d, t_ref, p_ref = rigid_probe
+    rot = _rotation(q)
+    move = lambda x: x @ rot.T + np.asarray(shift)  # noqa: E731
+    mesh = jc.Mesh(move(tm.vertices).astype(np.float32), tm.faces)
+    rays = jc.Rays(move(o).astype(np.float32), (d @ rot.T).astype(np.float32))
+    hits = jc.closest_hit(jc.BruteForce.build(mesh), rays)  # one layout: one compile
+    np.testing.assert_array_equal(np.asarray(hits.prim), p_ref)
+    hit = p_ref >= 0
+    np.testing.assert_allclose(np.asarray(hits.t)[hit], t_ref[hit], rtol=1e-4)
+
+
+@pytest.mark.parametrize("pool_size", [1, 37, 2048])
+def test_results_do_not_depend_on_batch_order_or_pool_size(fandisk_bvh, fandisk_rays, pool_size):
+    """Lane refill and chunking must not change a ray's answer, bit for bit: shuffled
+    batches and pool sizes from 1 lane to all rays give the same hits."""
+    o, d = fandisk_rays
+    base = jc.closest_hit(fandisk_bvh, jc.Rays(o, d))
+    perm = np.random.default_rng(pool_size).permutation(len(o))
+    shuffled = jc.closest_hit(fandisk_bvh, jc.Rays(o[perm], d[perm]), pool_size=pool_size)
+    inv = np.argsort(perm)
+    for a, b in zip(base, shuffled):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[inv])
+    anyh = jc.any_hit(fandisk_bvh, jc.Rays(o[perm], d[perm]), pool_size=pool_size)
+    np.testing.assert_array_equal(np.asarray(anyh)[inv], np.asarray(base.prim) >= 0)
+
+
+def test_survey_coordinates_near_1e6_keep_their_hits_in_float32():
+    """Hits lost at huge coordinates (a trimesh/Embree complaint with survey data): a
+    10 m sphere at (1e6, -2e6, 5e5), rays from 40 m away, all float32. Against the same
+    float32 inputs in float64 every clear hit is kept; against the exact (unrounded)
+    geometry the float32 *inputs* are 0.06 m off and about 2% of the rays change answer,
+    which only relative coordinates (``jaxcast.relative``) avoid."""
+    from jaxcast import relative
+
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    anchor = np.array([1e6, -2e6, 5e5])
+    v = tm.vertices * 10 + anchor
+    rng = np.random.default_rng(6)
+    u = rng.normal(size=(1024, 3))
+    o = anchor + 40 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    d = anchor + rng.normal(size=(1024, 3)) * 6 - o
+    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    ref, sure = _clear_hits_vs_float64(f32(v), tm.faces, f32(o), f32(d))
+    assert sure.sum() > 500
+    hits = jc.closest_hit(jc.BVH.build(jc.Mesh(f32(v).astype(np.float32), tm.faces)),
+                          jc.Rays(f32(o).astype(np.float32), f32(d).astype(np.float32)))
+    np.testing.assert_array_equal(np.asarray(hits.prim)[sure], ref[1][sure])
+    np.testing.assert_allclose(np.asarray(hits.t)[sure], ref[0][sure], rtol=1e-5)
+    # Relative coordinates: subtract an anchor in float64 on the host, then round.
+    exact, sure_exact = _clear_hits_vs_float64(v, tm.faces, o, d)
+    frame = relative.Frame.around(v)
+    rel = jc.closest_hit(jc.BVH.build(jc.Mesh(frame.to_local(v), tm.faces)),
+                         jc.Rays(frame.to_local(o), d.astype(np.float32)))
+    np.testing.assert_array_equal(np.asarray(rel.prim)[sure_exact], exact[1][sure_exact])
+    np.testing.assert_allclose(np.asarray(rel.t)[sure_exact], exact[0][sure_exact], rtol=1e-5)
+    lost = np.asarray(hits.prim)[sure_exact] != exact[1][sure_exact]
+    assert lost.sum() > 0  # what rounding the world coordinates costs (documented)
+
+
+def test_tiny_mesh_seen_from_far_keeps_its_hits_in_float32():
+    """A 1 mm box from 10 m (tiny meshes: lost or duplicated hits in other engines):
+    every ray aimed inside a face hits it at the right distance, and each ray through
+    the box counts exactly two crossings."""
+    box = trimesh.creation.box(extents=(1e-3, 1e-3, 1e-3))
+    bvh = jc.BVH.build(jc.Mesh(box.vertices.astype(np.float32), box.faces))
+    rng = np.random.default_rng(8)
+    u = rng.normal(size=(1024, 3))
+    o = 10 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    target = rng.uniform(-4e-4, 4e-4, size=(1024, 3))  # well inside the box
+    d = target - o
+    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    ref = brute_force(box.vertices, box.faces, f32(o), f32(d))
+    assert np.all(np.isfinite(ref[0]))
+    rays = jc.Rays(f32(o).astype(np.float32), f32(d).astype(np.float32))
+    hits = jc.closest_hit(bvh, rays)
+    np.testing.assert_array_equal(np.asarray(hits.prim) >= 0, True)
+    np.testing.assert_allclose(np.asarray(hits.t), ref[0], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(jc.all_hits(bvh, rays, max_hits=4).hit).sum(1), 2)

@@ -128,8 +128,12 @@ def _sah_split_by_size(bmin, bmax, cent, counts_node, starts_node, bins):
     return cost, axis, edge, ebin
 
 
-def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int):
+def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
+                    trav_cost: float = 0.5):
     """Binned SAH build, one tree level at a time, vectorized over all nodes of a level.
+
+    ``trav_cost`` is the cost of a traversal step relative to a triangle test in the
+    SAH (pbrt uses 1/8 to 1/2).
 
     Returns ``(order, nodes)``: the triangle order (leaves contiguous, depth-first), and
     per node (breadth-first ids): ``start, count, left, right, depth`` (``left = -1``
@@ -143,8 +147,6 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int):
     all_start, all_count, all_depth = [f_start], [f_count], [np.zeros(1, np.int64)]
     all_left, all_right = [], []  # (split node ids, left ids, right ids) per level
     n_nodes, depth = 1, 0
-    # Traversal step vs triangle test cost, relative (pbrt uses 1/8 to 1/2).
-    trav_cost = 0.5
     while f_ids.size:
         # Elements of the frontier nodes, node-contiguous.
         offs = np.concatenate([[0], np.cumsum(f_count)[:-1]])
