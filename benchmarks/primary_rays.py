@@ -28,10 +28,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--trimesh-rays", type=int, default=8192,
                         help="rays timed for trimesh's slow numpy engine (a subset)")
+    parser.add_argument("--devices", type=int, default=1,
+                        help="also shard the rays over this many host CPU devices")
     parser.add_argument("--quick", action="store_true", help="128x128, 3 repeats")
     args = parser.parse_args()
     if args.quick:
         args.size, args.repeats, args.trimesh_rays = 128, 3, 2048
+    if args.devices > 1:  # must be set before JAX starts
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={args.devices}")
 
     import jax
     import trimesh
@@ -65,6 +70,14 @@ def main() -> None:
     jax.block_until_ready(jc.closest_hit(bvh, rand))
     s = median_time(lambda: jax.block_until_ready(jc.closest_hit(bvh, rand)), args.repeats)
     rows.append(("jaxcast BVH", "closest, watertight", "random", n / s / 1e6, ""))
+    if args.devices > 1:
+        mesh_devices = jax.make_mesh((args.devices,), ("rays",))
+        spec = jax.sharding.NamedSharding(mesh_devices, jax.sharding.PartitionSpec("rays"))
+        sharded = jax.device_put(rays, spec)
+        jax.block_until_ready(jc.closest_hit(bvh, sharded))
+        s = median_time(lambda: jax.block_until_ready(jc.closest_hit(bvh, sharded)), args.repeats)
+        rows.append((f"jaxcast BVH, {args.devices} devices", "closest, watertight", "camera",
+                     n / s / 1e6, "rays sharded, shard_map"))
     jaxcast_mrays = rows[0][3]
 
     # --- peers ------------------------------------------------------------------------
@@ -107,13 +120,17 @@ def main() -> None:
     print(f"Machine: {machine()}")
     print(f"jaxcast BVH build {build_s:.2f} s ({bvh.stats['internal_nodes']} nodes, "
           f"{bvh.nbytes / 1e6:.1f} MB); first closest_hit call (compile + run) {first_s:.2f} s\n")
-    print("| engine | query | rays | Mrays/s | jaxcast / engine | note |")
-    print("| --- | --- | --- | ---: | ---: | --- |")
+    sharded_mrays = [r[3] for r in rows if "devices" in r[0]]
+    head = "| engine | query | rays | Mrays/s | jaxcast (1 device) / engine |"
+    head += f" jaxcast ({args.devices} devices) / engine |" if sharded_mrays else ""
+    print(head + " note |")
+    print("| --- | --- | --- | ---: | ---: |" + (" ---: |" if sharded_mrays else "") + " --- |")
     for engine_name, query, kind, mrays, note in rows:
-        ratio = jaxcast_mrays / mrays if np.isfinite(mrays) and not engine_name.startswith("jaxcast") else float("nan")
-        r = f"{ratio:.2f}x" if np.isfinite(ratio) else ""
+        peer = np.isfinite(mrays) and not engine_name.startswith("jaxcast")
+        ratios = [jaxcast_mrays] + sharded_mrays[:1]
+        cells = [f"{r / mrays:.3g}x" if peer else "" for r in ratios]
         m = f"{mrays:.3f}" if np.isfinite(mrays) else "-"
-        print(f"| {engine_name} | {query} | {kind} | {m} | {r} | {note} |")
+        print(f"| {engine_name} | {query} | {kind} | {m} | " + " | ".join(cells) + f" | {note} |")
 
 
 if __name__ == "__main__":
