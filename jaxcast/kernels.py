@@ -177,11 +177,11 @@ def _watertight(r: RayLanes, coords: jax.Array, row: jax.Array, t_limit):
 
     def shear(p):
         pz = _pick(r.kz, *p)
-        return _pick(r.kx, *p) - r.sx * pz, _pick(r.ky, *p) - r.sy * pz, pz
+        return _pick(r.kx, *p) - r.sx * pz, _pick(r.ky, *p) - r.sy * pz
 
-    ax, ay, az = shear(a)
-    bx, by, bz = shear(b)
-    cx, cy, cz = shear(c)
+    ax, ay = shear(a)
+    bx, by = shear(b)
+    cx, cy = shear(c)
     # Each edge function reads one edge's two vertices only, and the neighbour across
     # the edge must compute exactly its negation. XLA's CPU backend contracts
     # ``p*q - r*s`` into a fused multiply-add, which breaks that antisymmetry; the
@@ -191,10 +191,24 @@ def _watertight(r: RayLanes, coords: jax.Array, row: jax.Array, t_limit):
     w = _edge(bx, ay, by, ax)
     inside = ~(((u < 0) | (v < 0) | (w < 0)) & ((u > 0) | (v > 0) | (w > 0)))
     det = u + v + w
-    big_t = (u * az + v * bz + w * cz) * r.sz
-    t = big_t / det
+    # Distance from the triangle's plane, not the paper's barycentric interpolation of
+    # the vertices' depths: for long slivers seen along their length the depths are
+    # large and opposite, and T = U*Az + V*Bz + W*Cz cancels to garbage (a hit at 0.12
+    # computed as -2 between depths of +-100), which lost the hit the edge test found.
+    t = _plane_distance(r, a, b, c)
     hit = inside & (det != 0) & (t >= r.tmin) & (t <= t_limit)
     return hit, t
+
+
+def _plane_distance(r: RayLanes, a, b, c):
+    """``t`` where the ray meets the plane of the triangle with vertices ``a, b, c``
+    given relative to the ray origin: ``n . a / n . d`` with ``n = (b - a) x (c - a)``."""
+    e1x, e1y, e1z = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    e2x, e2y, e2z = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    return (nx * a[0] + ny * a[1] + nz * a[2]) / (nx * r.dx + ny * r.dy + nz * r.dz)
 
 
 

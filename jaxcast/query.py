@@ -119,6 +119,14 @@ def _lanes_for(table: jax.Array, ids: jax.Array) -> kernels.RayLanes:
     return kernels.prepare_lanes(row[:, 0:3], row[:, 3:6], tmin, tmax)
 
 
+def _restart(accel, state: Any, mask: jax.Array, lanes: kernels.RayLanes) -> Any:
+    """Start lanes ``mask`` over with new rays: the accelerator's own restart when it
+    has one (to avoid rewriting big per-lane buffers), else a fresh initial state."""
+    if hasattr(accel, "traversal_restart"):
+        return accel.traversal_restart(state, mask, lanes)
+    return select_lanes(mask, accel.traversal_init(lanes), state)
+
+
 def _trace(accel, table: jax.Array, acc, kernel: str, pool_size: int):
     """Run accumulator ``acc`` for every ray of ``table`` (see :func:`_ray_table`).
 
@@ -155,7 +163,7 @@ def _trace(accel, table: jax.Array, acc, kernel: str, pool_size: int):
         # The lanes' ray constants are recomputed from the ray table every iteration:
         # cheaper than carrying (and copying) them through the loop.
         lanes = _lanes_for(table, ids)
-        state = accel.traversal_restart(state, finished, lanes)
+        state = _restart(accel, state, finished, lanes)
         acc_state = select_lanes(finished, acc.init(lanes), acc_state)
         state, acc_state = accel.traversal_step(state, lanes, acc, acc_state, kernel)
         return ids, nxt, state, acc_state, out

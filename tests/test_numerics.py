@@ -269,20 +269,15 @@ def test_rays_through_vertices_and_edges_count_each_crossing_once(icosphere, see
     assert np.all(count[center_dist < 0.9] == 2)
 
 
-@pytest.mark.parametrize("length", [
-    2.0,
-    pytest.param(200.0, marks=pytest.mark.xfail(strict=True, reason=(
-        "kernels.py: the watertight test's t = sum(edge_i * z_i) / det cancels for slivers "
-        "spanning a depth range >> the hit distance (z_i = +-100 around a hit at 0.12): "
-        "1% error in the edge functions makes t negative and the hit is rejected; "
-        "fix: t from the plane, n.(v0 - o) / n.d, once the edge test says inside"))),
-])
+@pytest.mark.parametrize("length", [2.0, 200.0])
 def test_needle_and_sliver_triangles_close_a_surface_without_leaks(length):
     """Needles and slivers make Moller-Trumbore's u, v ill-conditioned; the watertight
     test still never lets a ray through their shared edges or vertices: a thin
     cylinder (radius 0.01) made of 2000 slivers of aspect ratio ``length / 6e-5`` (3e4
-    passes; 3e6 leaks 1 ray in 8002, see the xfail), rays from its axis at every vertex
-    and edge midpoint."""
+    and 3e6), rays from its axis at every vertex and edge midpoint. At 3e6 the paper's
+    t (barycentric interpolation of the vertices' depths, +-100 around a hit at 0.12)
+    cancelled to a negative value and rejected a hit the edge test had found, 1 ray in
+    8002; t now comes from the plane."""
     k = 1000
     a = np.linspace(0, 2 * np.pi, k, endpoint=False)
     ring = np.stack([np.cos(a), np.sin(a)], 1) * 0.01

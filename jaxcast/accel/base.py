@@ -9,10 +9,10 @@ lanes (one ray per lane):
   loop iteration. Candidate triangles go through :func:`test_triangles`, which runs the
   kernel and hands the hits to the query's accumulator ``acc``.
 * ``traversal_active(state) -> (P,) bool``: lanes with work left.
-* ``traversal_restart(state, mask, lanes) -> state``: lanes in ``mask`` start over
-  with new rays ``lanes`` (the lane pool refills finished lanes). Accelerators that keep
-  big per-lane buffers (a stack) reset only their counters here, so the buffers are
-  never copied.
+* ``traversal_restart(state, mask, lanes) -> state`` (optional): lanes in ``mask``
+  start over with new rays ``lanes`` (the lane pool refills finished lanes). Without
+  it the driver selects a fresh ``traversal_init`` state; accelerators that keep big
+  per-lane buffers (a stack) define it to reset only their counters.
 
 The accumulator decides what a query keeps (closest hit, any hit, k nearest) and tells
 traversal how far a ray still needs to look (``acc.limit``); traversal never needs to
