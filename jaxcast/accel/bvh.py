@@ -56,6 +56,8 @@ def _sah_split(bmin, bmax, cent, counts_node, starts_node, bins):
     each axis ``(E, 3)``.
     """
     k = counts_node.shape[0]
+    # Bin boxes and areas only rank candidate splits: float32 halves the memory traffic.
+    bmin, bmax = bmin.astype(np.float32), bmax.astype(np.float32)
     seg = np.repeat(np.arange(k), counts_node)
     cmin = np.minimum.reduceat(cent, starts_node, axis=0)
     cmax = np.maximum.reduceat(cent, starts_node, axis=0)
@@ -69,8 +71,8 @@ def _sah_split(bmin, bmax, cent, counts_node, starts_node, bins):
     nkeys = k * 3 * bins
     flat = key.ravel()
     cnt = np.bincount(flat, minlength=nkeys).reshape(k, 3, bins)
-    lo = np.full((nkeys, 3), np.inf)
-    hi = np.full((nkeys, 3), -np.inf)
+    lo = np.full((nkeys, 3), np.inf, np.float32)
+    hi = np.full((nkeys, 3), -np.inf, np.float32)
     # Segmented min/max by sorting keys (much faster than ufunc.at).
     by_key = np.argsort(flat, kind="stable")
     sorted_keys = flat[by_key]
