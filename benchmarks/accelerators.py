@@ -98,7 +98,7 @@ def main():
             shape = s.get("resolution") or s.get("depth")
             rows.append((name, mesh.num_faces, label, shape, f"{mrays:.3f}", f"{s['build_seconds']:.2f}",
                          f"{accel.nbytes / 2**20:.1f}", s.get("references", "-"), f"{first:.1f}"))
-            print(rows[-1], flush=True)
+            print(rows[-1], file=sys.stderr, flush=True)
     print()
     print(table(["mesh", "tris", "structure", "shape", "Mrays/s", "build s", "MiB", "refs",
                  "first call s"], rows))
@@ -114,7 +114,7 @@ def main():
         grid_rows.append((n, s["resolution"], f"{mrays:.3f}", f"{s['build_seconds']:.2f}",
                           f"{g.nbytes / 2**20:.1f}", f"{s['references_per_triangle']:.2f}"))
         mr.append(mrays), bt.append(s["build_seconds"]), mem.append(g.nbytes / 2**20)
-        print(grid_rows[-1], flush=True)
+        print(grid_rows[-1], file=sys.stderr, flush=True)
     print("\n## grid resolution sweep (fandisk)\n")
     print(table(["N (longest axis)", "cells", "Mrays/s", "build s", "MiB", "refs/tri"], grid_rows))
     plot("grid_resolution", res, {"Mrays/s": mr, "build s": bt, "MiB": mem}, "resolution N")
@@ -128,7 +128,7 @@ def main():
         oct_rows.append((d, s["leaves"], f"{mrays:.3f}", f"{s['build_seconds']:.2f}",
                          f"{o.nbytes / 2**20:.1f}", f"{s['mean_leaf_size']:.1f}"))
         mr.append(mrays), bt.append(s["build_seconds"]), mem.append(o.nbytes / 2**20)
-        print(oct_rows[-1], flush=True)
+        print(oct_rows[-1], file=sys.stderr, flush=True)
     print("\n## octree depth sweep (fandisk, leaf_size 8)\n")
     print(table(["max_depth", "leaves", "Mrays/s", "build s", "MiB", "mean leaf"], oct_rows))
     plot("octree_depth", depths, {"Mrays/s": mr, "build s": bt, "MiB": mem}, "max_depth", logx=False)

@@ -40,40 +40,12 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 from common import RESULTS, machine, median_time  # noqa: E402
+from reference import inside_points  # noqa: E402  (tests/reference.py)
 
 CHUNK = 1 << 18  # rays per query call in the big runs: one compiled shape
 
 
 # --- rays -------------------------------------------------------------------------
-def inside_points(tm, n: int, rng) -> np.ndarray:
-    """Points strictly inside a closed mesh (as ``tests/test_numerics.py``): surface
-    samples pushed inwards by 1% of the diagonal, kept where three float64 parity votes
-    agree."""
-    from reference import brute_force
-
-    pts, face = __import__("trimesh").sample.sample_surface(tm, 3 * n, seed=int(rng.integers(1 << 30)))
-    scale = np.linalg.norm(tm.extents)
-    pts = pts - tm.face_normals[face] * 0.01 * scale
-    votes = []
-    for _ in range(3):
-        d = rng.normal(size=3)
-        dirs = np.broadcast_to(d / np.linalg.norm(d), pts.shape)
-        count = np.zeros(len(pts), int)
-        tmin = np.zeros(len(pts))
-        active = np.arange(len(pts))
-        for _ in range(40):
-            t, _, _, _ = brute_force(tm.vertices, tm.faces, pts[active], dirs[active],
-                                     tmin=tmin[active], chunk=64)
-            hit = np.isfinite(t)
-            count[active[hit]] += 1
-            tmin[active[hit]] = t[hit] * (1 + 1e-9) + 1e-9 * scale
-            active = active[hit]
-            if not active.size:
-                break
-        votes.append(count % 2 == 1)
-    return pts[np.all(votes, axis=0)][:n]
-
-
 def vertex_edge_targets(tm) -> np.ndarray:
     """Every vertex and every edge midpoint."""
     return np.concatenate([tm.vertices, tm.vertices[tm.edges_unique].mean(axis=1)])
@@ -86,7 +58,7 @@ class LeakRays:
     def __init__(self, tm, n_points: int, rng):
         self.tm = tm
         self.targets = vertex_edge_targets(tm)
-        self.points = inside_points(tm, n_points, rng)
+        self.points = inside_points(tm, n_points, rng, oversample=3)
         self.count = len(self.points) * len(self.targets)
 
     def chunk(self, start: int, size: int, dtype=np.float32):

@@ -87,3 +87,30 @@ def random_soup(rng, n, scale=1.0):
     centers = rng.uniform(-1, 1, size=(n, 1, 3))
     tris = centers + rng.normal(size=(n, 3, 3)) * 0.15
     return (tris.reshape(-1, 3) * scale), np.arange(3 * n).reshape(n, 3)
+
+
+def inside_points(tm: trimesh.Trimesh, n: int, rng, oversample: int = 4) -> np.ndarray:
+    """Up to ``n`` points strictly inside a closed mesh: ``oversample * n`` surface
+    samples pushed inwards by 1% of the diagonal, kept where the float64 parity of the
+    crossings along three random directions says inside, unanimously."""
+    pts, face = trimesh.sample.sample_surface(tm, oversample * n, seed=int(rng.integers(1 << 30)))
+    scale = np.linalg.norm(tm.extents)
+    pts = pts - tm.face_normals[face] * 0.01 * scale
+    votes = []
+    for _ in range(3):
+        d = rng.normal(size=3)
+        dirs = np.broadcast_to(d / np.linalg.norm(d), pts.shape)
+        count = np.zeros(len(pts), int)
+        tmin = np.zeros(len(pts))
+        active = np.arange(len(pts))
+        for _ in range(40):  # follow each ray from crossing to crossing
+            t, _, _, _ = brute_force(tm.vertices, tm.faces, pts[active], dirs[active],
+                                     tmin=tmin[active], chunk=64)
+            hit = np.isfinite(t)
+            count[active[hit]] += 1
+            tmin[active[hit]] = t[hit] * (1 + 1e-9) + 1e-9 * scale
+            active = active[hit]
+            if not active.size:
+                break
+        votes.append(count % 2 == 1)
+    return pts[np.all(votes, axis=0)][:n]

@@ -7,33 +7,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import brute_force
-
-
-def _inside_points(tm: trimesh.Trimesh, n: int, rng) -> np.ndarray:
-    """Points strictly inside a closed mesh: surface samples pushed inwards, kept only
-    where a float64 parity vote over 3 random directions says inside unanimously."""
-    pts, face = trimesh.sample.sample_surface(tm, 4 * n, seed=int(rng.integers(1 << 30)))
-    scale = np.linalg.norm(tm.extents)
-    pts = pts - tm.face_normals[face] * 0.01 * scale
-    votes = []
-    for _ in range(3):
-        d = rng.normal(size=3)
-        dirs = np.broadcast_to(d / np.linalg.norm(d), pts.shape)
-        # Parity of all crossings: count hits along the ray with the reference.
-        v, f = tm.vertices, tm.faces
-        count = np.zeros(len(pts), int)
-        tmin = np.zeros(len(pts))
-        for _ in range(40):
-            t, p, _, _ = brute_force(v, f, pts, dirs, tmin=tmin)
-            hit = np.isfinite(t)
-            if not hit.any():
-                break
-            count += hit
-            tmin = np.where(hit, t * (1 + 1e-9) + 1e-9 * scale, np.inf)
-        votes.append(count % 2 == 1)
-    inside = np.all(votes, axis=0)
-    return pts[inside][:n]
+from reference import brute_force, inside_points
 
 
 def _vertex_and_edge_targets(tm: trimesh.Trimesh, n: int, rng) -> np.ndarray:
@@ -52,7 +26,7 @@ def test_rays_through_vertices_and_edges_do_not_leak_out_of_closed_meshes(mesh_n
     rng = np.random.default_rng(3)
     tm = trimesh.creation.icosphere(subdivisions=3) if mesh_name == "icosphere" else fandisk_tm
     assert tm.is_watertight
-    origins = np.zeros((1, 3)) if mesh_name == "icosphere" else _inside_points(tm, 4, rng)
+    origins = np.zeros((1, 3)) if mesh_name == "icosphere" else inside_points(tm, 4, rng)
     targets = _vertex_and_edge_targets(tm, 256, rng)
     o = np.repeat(origins, len(targets), axis=0)
     d = np.tile(targets, (len(origins), 1)) - o
