@@ -234,6 +234,13 @@ def _ray_axis_sharding(rays: Rays):
     return sharding.mesh, axis
 
 
+def _traversal_view(accel: Any) -> Any:
+    """What the jitted queries receive: the accelerator's padded traversal arrays when it
+    offers them (so similar meshes share compiled programs), else the accelerator."""
+    view = getattr(accel, "traversal_view", None)
+    return view() if view is not None else accel
+
+
 def _dispatch(impl, accel: Any, rays: Rays, **static) -> Any:
     """Run a query, per device when the rays are sharded along the ray axis.
 
@@ -241,6 +248,7 @@ def _dispatch(impl, accel: Any, rays: Rays, **static) -> Any:
     accelerator replicated, and results come back sharded the same way. Anything else
     (one device, or values inside a caller's ``jit``) runs as one program.
     """
+    accel = _traversal_view(accel)
     split = _ray_axis_sharding(rays)
     if split is None:
         return impl(accel, rays, **static)
@@ -561,6 +569,6 @@ def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "wate
         return jnp.zeros((0,), bool)
     if not isinstance(points, jax.core.Tracer):
         points = jnp.asarray(points, jnp.result_type(_float_dtype(points), accel.triangles.coords.dtype))
-    return _contains_votes_jit(accel, points, max_hits=max_hits, kernel=kernel,
+    return _contains_votes_jit(_traversal_view(accel), points, max_hits=max_hits, kernel=kernel,
                                pool_size=int(pool_size))[0]
 

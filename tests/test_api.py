@@ -153,3 +153,26 @@ def test_load_through_trimesh(tmp_path):
     mesh = jc.load(path)
     assert mesh.num_faces == 12
     assert jc.load(jc.geometry.default_scene_path()).num_faces > 1000
+
+
+def test_meshes_of_similar_size_share_one_compiled_query():
+    """Traversal arrays are padded to size buckets, so a second mesh of similar size
+    (different triangle count, different tree) reuses the compiled program."""
+    import trimesh
+
+    from jaxcast import query
+
+    a = trimesh.creation.icosphere(subdivisions=3)  # 1280 faces
+    b = trimesh.Trimesh(a.vertices * [1.0, 0.8, 1.2], a.faces[:1100], process=False)
+    bvh_a = jc.BVH.build(jc.Mesh.from_trimesh(a))
+    bvh_b = jc.BVH.build(jc.Mesh.from_trimesh(b))
+    assert bvh_a.node_children.shape != bvh_b.node_children.shape
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(257, 3)) * 3
+    rays = jc.Rays(o, -o)
+    jc.closest_hit(bvh_a, rays)
+    before = query._closest_hit._cache_size()
+    hits = jc.closest_hit(bvh_b, rays)
+    assert query._closest_hit._cache_size() == before
+    ref = jc.closest_hit(jc.BruteForce.build(jc.Mesh.from_trimesh(b)), rays)
+    np.testing.assert_array_equal(np.asarray(hits.prim), np.asarray(ref.prim))

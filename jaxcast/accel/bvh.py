@@ -381,6 +381,26 @@ class BVH:
                                self.leaf_rows, self.levels)
         return replace(self, triangles=replace(self.triangles, coords=coords), node_bounds=bounds)
 
+    def traversal_view(self) -> "BVH":
+        """The arrays traversal reads, padded to power-of-two sizes, without refit data.
+
+        Queries compile once per array shape: padding the triangle table and the node
+        arrays to size buckets (and the stack to a multiple of 8) lets meshes of similar
+        size share one compiled program instead of compiling each. Padding rows are
+        never referenced. Differentiable (padding is a concatenation).
+        """
+        def pad(x, fill):
+            rows = 1 << max(int(x.shape[0]) - 1, 0).bit_length()
+            if rows == x.shape[0]:
+                return x
+            filler = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, x.dtype)
+            return jnp.concatenate([x, filler])
+
+        triangles = TriangleTable(coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
+        return replace(self, triangles=triangles, node_bounds=pad(self.node_bounds, jnp.nan),
+                       node_children=pad(self.node_children, 0), faces=None, leaf_rows=None,
+                       levels=(), num_vertices=0, stack_size=-(-self.stack_size // 8) * 8)
+
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays traversal reads (node boxes, children, triangles)."""
