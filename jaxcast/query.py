@@ -14,6 +14,7 @@ refilled from the queue of rays as they finish, so a slow ray holds up only its 
 from __future__ import annotations
 
 import functools
+import weakref
 from typing import Any, NamedTuple
 
 import jax
@@ -234,11 +235,27 @@ def _ray_axis_sharding(rays: Rays):
     return sharding.mesh, axis
 
 
+_VIEWS: dict[int, Any] = {}
+
+
 def _traversal_view(accel: Any) -> Any:
     """What the jitted queries receive: the accelerator's padded traversal arrays when it
-    offers them (so similar meshes share compiled programs), else the accelerator."""
-    view = getattr(accel, "traversal_view", None)
-    return view() if view is not None else accel
+    offers them (so similar meshes share compiled programs), else the accelerator.
+
+    Views of concrete accelerators are kept while the accelerator lives, so repeated
+    queries do not pay for the padding copy again.
+    """
+    make = getattr(accel, "traversal_view", None)
+    if make is None:
+        return accel
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(accel)):
+        return make()
+    key = id(accel)
+    view = _VIEWS.get(key)
+    if view is None:
+        view = _VIEWS[key] = make()
+        weakref.finalize(accel, _VIEWS.pop, key, None)
+    return view
 
 
 def _dispatch(impl, accel: Any, rays: Rays, **static) -> Any:
