@@ -253,7 +253,11 @@ def _traversal_view(accel: Any) -> Any:
     key = id(accel)
     view = _VIEWS.get(key)
     if view is None:
-        view = _VIEWS[key] = make()
+        # Concrete arrays even while a caller's jit traces (the accelerator is then a
+        # closed-over constant): a traced view must not outlive the trace.
+        with jax.ensure_compile_time_eval():
+            view = make()
+        _VIEWS[key] = view
         weakref.finalize(accel, _VIEWS.pop, key, None)
     return view
 
