@@ -8,7 +8,7 @@ through the Lambert term (direction and inverse-square distance to the light); s
 visibility is boolean and contributes no gradient (see ``jaxcast.render.effects``).
 
     python examples/fit_light.py                      # 48 x 48, 300 steps, about a minute
-    python examples/fit_light.py --steps 20 --size 32 --out /tmp/fit
+    python examples/fit_light.py --steps 20 --size 32 --out fit-out
 
 Writes ``before.png``, ``after.png`` and ``target.png`` to ``--out`` (default: the
 current directory).
