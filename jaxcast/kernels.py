@@ -2,9 +2,9 @@
 
 Every function here takes and returns arrays of one shape (a batch of "lanes", one ray
 per lane) and uses only elementwise operations, so it runs as the same batched code
-whether called on a batch or under ``vmap``. Triangles arrive as the nine columns of a
-gathered :class:`~jaxcast.geometry.TriangleTable` row; rays as a :class:`RayLanes`,
-precomputed once per ray.
+whether called on a batch or under ``vmap``. :func:`intersect` gathers each lane's
+triangle row from a :class:`~jaxcast.geometry.TriangleTable`'s ``(F, 9)`` coordinates;
+rays arrive as a :class:`RayLanes`, precomputed per ray.
 
 Kernels:
 
@@ -15,7 +15,9 @@ Kernels:
   through a shared edge or vertex can never slip between the triangles. Edge functions
   that come out exactly zero count as inside (a ray through an edge may hit both
   faces: a duplicate, never a leak). The paper's double-precision re-test of zero edge
-  functions is not done.
+  functions is not done. ``t`` is the distance to the triangle's plane rather than the
+  paper's barycentric interpolation of the vertices' depths, which cancels on long
+  slivers seen along their length (see ``_watertight``).
 * ``"moller"``: Möller and Trumbore, "Fast, Minimum Storage Ray/Triangle Intersection",
   JGT 1997, without an epsilon on the determinant (only exactly parallel rays are
   rejected). Cheaper, but rounding in ``u`` and ``v`` lets rays through edges miss both
