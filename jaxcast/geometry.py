@@ -183,3 +183,10 @@ class TriangleTable:
     @property
     def size(self) -> int:
         return int(self.coords.shape[0])
+
+    def refit(self, vertices: Any, faces: Any) -> "TriangleTable":
+        """The same rows over moved ``vertices`` ``(V, 3)``, row ``i`` being triangle
+        ``faces[i]``; jittable and differentiable in ``vertices``."""
+        dtype = float_dtype(vertices, self.coords)
+        coords = jnp.asarray(vertices, dtype)[faces].reshape(-1, 9)
+        return TriangleTable(coords=coords, prim=self.prim)

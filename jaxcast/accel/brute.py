@@ -54,9 +54,7 @@ class BruteForce:
         """The same triangles over moved vertices ``(V, 3)``; jittable, differentiable."""
         if tuple(vertices.shape) != (self.num_vertices, 3):
             raise ValueError(f"vertices must have shape ({self.num_vertices}, 3), got {tuple(vertices.shape)}")
-        dtype = float_dtype(vertices, self.triangles.coords)
-        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
-        return replace(self, triangles=replace(self.triangles, coords=coords))
+        return replace(self, triangles=self.triangles.refit(vertices, self.faces))
 
     @property
     def nbytes(self) -> int:

@@ -374,12 +374,11 @@ class BVH:
             )
         if not isinstance(vertices, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(vertices))):
             raise ValueError("vertices must be finite")
-        dtype = float_dtype(vertices, self.triangles.coords)
-        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
+        triangles = self.triangles.refit(vertices, self.faces)
         # Boxes only steer traversal, which carries no gradient.
-        bounds = _refit_bounds(jax.lax.stop_gradient(coords), self.node_children,
+        bounds = _refit_bounds(jax.lax.stop_gradient(triangles.coords), self.node_children,
                                self.leaf_rows, self.levels)
-        return replace(self, triangles=replace(self.triangles, coords=coords), node_bounds=bounds)
+        return replace(self, triangles=triangles, node_bounds=bounds)
 
     def traversal_view(self) -> "BVH":
         """The arrays traversal reads, padded to power-of-two sizes, without refit data.

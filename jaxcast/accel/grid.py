@@ -318,9 +318,7 @@ class Grid:
         checked, and moving them farther may miss hits.
         """
         vertices = check_refit_vertices(vertices, self.num_vertices, self.anchor, self.margin, "Grid")
-        dtype = float_dtype(vertices, self.triangles.coords)
-        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
-        return replace(self, triangles=replace(self.triangles, coords=coords))
+        return replace(self, triangles=self.triangles.refit(vertices, self.faces))
 
     @property
     def nbytes(self) -> int:

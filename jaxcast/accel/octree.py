@@ -244,9 +244,7 @@ class Octree:
         ``ValueError`` (rebuild instead), traced ones are not checked.
         """
         vertices = check_refit_vertices(vertices, self.num_vertices, self.anchor, self.margin, "Octree")
-        dtype = float_dtype(vertices, self.triangles.coords)
-        coords = jnp.asarray(vertices, dtype)[self.faces].reshape(-1, 9)
-        return replace(self, triangles=replace(self.triangles, coords=coords))
+        return replace(self, triangles=self.triangles.refit(vertices, self.faces))
 
     @property
     def nbytes(self) -> int:
