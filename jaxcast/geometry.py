@@ -34,7 +34,8 @@ def float_dtype(*arrays: Any) -> np.dtype:
     return np.dtype(np.float32)
 
 
-def _is_concrete(x: Any) -> bool:
+def is_concrete(x: Any) -> bool:
+    """``x`` holds values (not a tracer inside ``jit``), so it can be validated."""
     return not isinstance(x, jax.core.Tracer)
 
 
@@ -85,11 +86,6 @@ class Mesh:
         v = np.asarray(self.vertices)[np.unique(np.asarray(self.faces))]
         return np.stack([v.min(0), v.max(0)])
 
-    def triangle_coordinates(self, order: np.ndarray | None = None) -> jax.Array:
-        """``(F, 9)`` rows ``v0x v0y v0z v1x ... v2z`` (differentiable in ``vertices``)."""
-        faces = np.asarray(self.faces) if order is None else np.asarray(self.faces)[order]
-        return jnp.asarray(self.vertices)[faces].reshape(-1, 9)
-
     def __repr__(self) -> str:
         return f"Mesh(vertices={self.num_vertices}, faces={self.num_faces}, dtype={self.vertices.dtype})"
 
@@ -124,7 +120,7 @@ def _validate_vertices(vertices: Any, faces: np.ndarray) -> jax.Array:
             f"but there are {vertices.shape[0]} vertices"
         )
     dtype = float_dtype(vertices)
-    if _is_concrete(vertices):
+    if is_concrete(vertices):
         v = np.asarray(vertices)
         if not np.issubdtype(v.dtype, np.number):
             raise ValueError(f"vertices must be numeric, got dtype {v.dtype}")

@@ -10,13 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import pytree_dataclass, replace, static_field
-from .geometry import float_dtype
+from .geometry import float_dtype, is_concrete
 
 __all__ = ["Rays", "Camera"]
-
-
-def _concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
 
 
 def _as_points(name: str, x: Any) -> Any:
@@ -24,7 +20,7 @@ def _as_points(name: str, x: Any) -> Any:
         x = np.asarray(x)
     if x.ndim != 2 or x.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {tuple(x.shape)}")
-    if _concrete(x):
+    if is_concrete(x):
         x = np.asarray(x)
         if not np.issubdtype(x.dtype, np.number):
             raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
@@ -45,7 +41,7 @@ def _as_limit(name: str, x: Any, n: int) -> Any:
         x = x.reshape(1)
     if x.ndim != 1 or x.shape[0] not in (1, n):
         raise ValueError(f"{name} must be a scalar or have shape ({n},), got {tuple(x.shape)}")
-    if _concrete(x):
+    if is_concrete(x):
         x = np.asarray(x)
         if np.isnan(x).any():
             raise ValueError(f"{name} must not be NaN")
@@ -84,7 +80,7 @@ class Rays:
                 f"origins and directions must have the same N, got {origins.shape[0]} and "
                 f"{directions.shape[0]}"
             )
-        if _concrete(directions):
+        if is_concrete(directions):
             zero = ~np.any(np.asarray(directions) != 0, axis=1)
             if zero.any():
                 raise ValueError(
@@ -93,7 +89,7 @@ class Rays:
                 )
         tmin = _as_limit("tmin", tmin, n)
         tmax = _as_limit("tmax", tmax, n)
-        if _concrete(tmin) and _concrete(tmax):
+        if is_concrete(tmin) and is_concrete(tmax):
             if (np.asarray(tmin) < 0).any():
                 raise ValueError("tmin must be >= 0")
             if (np.asarray(tmin) > np.asarray(tmax)).any():

@@ -78,20 +78,13 @@ def triangle_distance(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Ar
 
 
 def test_triangles(table: TriangleTable, lanes: kernels.RayLanes, row: jax.Array,
-                   valid: jax.Array, acc: Accumulator, acc_state: Any, kernel: str,
-                   limit: jax.Array | None = None) -> Any:
+                   valid: jax.Array, acc: Accumulator, acc_state: Any, kernel: str) -> Any:
     """Test each lane's ray against triangle-table row ``row`` where ``valid``, and offer
     the hits to the accumulator.
 
     ``row`` must be in range everywhere (clamp invalid lanes to any real row).
-    ``limit`` (optional, per lane) further caps the accepted ``t``: spatial subdivisions
-    pass the far end of the current cell, so a hit beyond the cell is left for the cell
-    that contains it (where it will be met again) and cannot end the search early.
     """
-    t_limit = acc.limit(acc_state, lanes)
-    if limit is not None:
-        t_limit = jnp.minimum(t_limit, limit)
-    t = triangle_distance(table, lanes, row, valid, t_limit, kernel)
+    t = triangle_distance(table, lanes, row, valid, acc.limit(acc_state, lanes), kernel)
     return acc.update(acc_state, t < jnp.inf, t, row)
 
 
