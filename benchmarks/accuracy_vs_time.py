@@ -265,7 +265,7 @@ def self_hits(args, tm, rng):
     import jax.numpy as jnp
 
     import jaxcast as jc
-    from jaxcast.rays import make_rays
+    from jaxcast.rays import unchecked_rays
 
     out = []
     n_total = args.spawn_rays
@@ -298,8 +298,8 @@ def self_hits(args, tm, rng):
             p = np.asarray(rays.at(hits.t))
             p = np.where(hit[:, None], p, o)
             methods = {
-                "no offset": make_rays(jnp.asarray(p), jnp.asarray(w), 0.0),
-                "tmin = 1e-4": make_rays(jnp.asarray(p), jnp.asarray(w), 1e-4),
+                "no offset": unchecked_rays(jnp.asarray(p), jnp.asarray(w), 0.0),
+                "tmin = 1e-4": unchecked_rays(jnp.asarray(p), jnp.asarray(w), 1e-4),
                 "spawn, no accel": jc.spawn(rays, hits, w),
                 "spawn(accel=bvh)": jc.spawn(rays, hits, w, accel=bvh),
             }

@@ -11,7 +11,8 @@ programs (``jit``, ``vmap``, ``grad``)::
 
 from .accel import BSP, BVH, painter_order, BruteForce, Grid, Octree
 from .geometry import Mesh, load
-from .query import Hits, all_hits, any_hit, closest_hit, contains, count_hits
+from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containment, contains,
+                    count_hits)
 from .rays import Camera, Rays
 from .relative import Frame
 from .spawn import spawn
@@ -20,5 +21,5 @@ from .render import Material, PointLight, Scene, render  # the function shadows 
 __version__ = "0.1.0"
 
 __all__ = ["Mesh", "load", "Rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
-           "any_hit", "all_hits", "count_hits", "contains", "spawn", "Frame", "Scene", "Material",
+           "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
            "PointLight", "render", "__version__"]

@@ -1,7 +1,9 @@
 """A frozen dataclass registered as a JAX pytree, without running ``__init__`` on unflatten.
 
 Public constructors validate user input; JAX rebuilds pytrees with tracers or
-placeholder objects as leaves, so unflattening must bypass that validation.
+placeholder objects as leaves, so unflattening must bypass that validation
+(:func:`unchecked`). Classes without a validating ``__init__`` (the accelerators) are
+built with the generated dataclass constructor.
 """
 
 from __future__ import annotations
@@ -41,20 +43,25 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
         return [getattr(obj, n) for n in data_names], tuple(getattr(obj, n) for n in meta_names)
 
     def unflatten(meta, children):
-        obj = object.__new__(cls)
-        for n, v in zip(data_names, children):
-            object.__setattr__(obj, n, v)
-        for n, v in zip(meta_names, meta):
-            object.__setattr__(obj, n, v)
-        return obj
+        return unchecked(cls, **dict(zip(data_names, children)), **dict(zip(meta_names, meta)))
 
     jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
     return cls
 
 
+def unchecked(cls: type[T], **fields: Any) -> T:
+    """An instance of pytree dataclass ``cls`` from all its field values, bypassing a
+    validating ``__init__`` (for values that are known good, or traced)."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    if set(fields) != set(names):
+        raise TypeError(f"{cls.__name__} needs fields {names}, got {sorted(fields)}")
+    obj = object.__new__(cls)
+    for name in names:
+        object.__setattr__(obj, name, fields[name])
+    return obj
+
+
 def replace(obj: T, **changes: Any) -> T:
     """A copy of a pytree dataclass with some fields changed (no validation)."""
-    new = object.__new__(type(obj))
-    for f in dataclasses.fields(obj):
-        object.__setattr__(new, f.name, changes.get(f.name, getattr(obj, f.name)))
-    return new
+    return unchecked(type(obj), **{f.name: changes.get(f.name, getattr(obj, f.name))
+                                   for f in dataclasses.fields(obj)})

@@ -107,7 +107,7 @@ def render(args: argparse.Namespace) -> int:
     from PIL import Image
 
     import jaxcast as jc
-    from jaxcast.rays import make_rays
+    from jaxcast.rays import unchecked_rays
     from jaxcast.render.effects import EFFECTS, render_rays
     from jaxcast.render.shading import to_uint8
 
@@ -149,7 +149,7 @@ def render(args: argparse.Namespace) -> int:
         if k < tile:  # pad the last tile: same shape, no recompile
             o = jnp.concatenate([o, jnp.broadcast_to(o[:1], (tile - k, 3))])
             d = jnp.concatenate([d, jnp.broadcast_to(d[:1], (tile - k, 3))])
-        batch = make_rays(o, d, jnp.where(live, 0.0, 1.0), jnp.where(live, jnp.inf, 0.0))
+        batch = unchecked_rays(o, d, jnp.where(live, 0.0, 1.0), jnp.where(live, jnp.inf, 0.0))
         color, depth, normal, _, stats = render_rays(scene, batch, profile=args.stats)
         jax.block_until_ready(color)
         parts.append((color[:k], depth[:k], normal[:k]))

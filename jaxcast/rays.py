@@ -8,10 +8,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import pytree_dataclass, replace, static_field
+from ._pytree import pytree_dataclass, replace, static_field, unchecked
 from .geometry import float_dtype, is_concrete
 
-__all__ = ["Rays", "Camera"]
+__all__ = ["Rays", "Camera", "unchecked_rays", "as_points", "EMPTY_TMIN", "EMPTY_TMAX"]
+
+# A ray with nothing to find: ``tmin > tmax`` (an empty interval) misses everything
+# without a branch. Used for padding and for rays masked off.
+EMPTY_TMIN = 1.0
+EMPTY_TMAX = 0.0
 
 
 def _on_device(x: Any) -> bool:
@@ -45,7 +50,9 @@ def _faults(bad: Any) -> tuple[int, int]:
     return int(count), int(first)
 
 
-def _as_points(name: str, x: Any) -> Any:
+def as_points(name: str, x: Any) -> Any:
+    """``x`` checked as ``(N, 3)`` finite numbers (values only where concrete);
+    ``ValueError`` naming ``name`` otherwise. Returns ``x`` (NumPy for non-arrays)."""
     if not isinstance(x, jax.Array):
         x = np.asarray(x)
     if x.ndim != 2 or x.shape[-1] != 3:
@@ -123,8 +130,8 @@ class Rays:
     tmax: jax.Array
 
     def __init__(self, origins: Any, directions: Any, tmin: Any = 0.0, tmax: Any = jnp.inf):
-        origins = _as_points("origins", origins)
-        directions = _as_points("directions", directions)
+        origins = as_points("origins", origins)
+        directions = as_points("directions", directions)
         n = origins.shape[0]
         if directions.shape[0] != n:
             raise ValueError(
@@ -251,18 +258,8 @@ class Camera:
         true_up = np.cross(backward, right)
         rotation = np.stack([right, true_up, backward], axis=1)
         dtype = float_dtype(np.asarray(eye))
-        return cls._make(
-            jnp.asarray(eye_np, dtype), jnp.asarray(rotation, dtype), jnp.asarray(fov, dtype),
-            int(width), int(height),
-        )
-
-    @classmethod
-    def _make(cls, eye, rotation, fov_deg, width, height) -> "Camera":
-        obj = object.__new__(cls)
-        for k, v in dict(eye=eye, rotation=rotation, fov_deg=fov_deg, width=width,
-                         height=height).items():
-            object.__setattr__(obj, k, v)
-        return obj
+        return cls(eye=jnp.asarray(eye_np, dtype), rotation=jnp.asarray(rotation, dtype),
+                   fov_deg=jnp.asarray(fov, dtype), width=int(width), height=int(height))
 
     def rays(self) -> Rays:
         """One unit-length ray per pixel centre, row-major (row 0 is the top of the image).
@@ -280,17 +277,25 @@ class Camera:
         directions = local @ self.rotation.T
         directions = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
         origins = jnp.broadcast_to(self.eye, directions.shape)
-        return make_rays(origins, directions)
+        return unchecked_rays(origins, directions)
 
 
-def make_rays(origins: jax.Array, directions: jax.Array, tmin: Any = 0.0,
-              tmax: Any = jnp.inf) -> Rays:
-    """Rays from arrays jaxcast produced itself (no validation; for internal use)."""
+def unchecked_rays(origins: jax.Array, directions: jax.Array, tmin: Any = 0.0,
+                   tmax: Any = jnp.inf) -> Rays:
+    """:class:`Rays` without validation, for arrays whose values are known good (or
+    traced: inside ``jit`` :class:`Rays` checks only shapes anyway).
+
+    Args:
+      origins: ``(N, 3)`` float array; its dtype is the rays' dtype.
+      directions: ``(N, 3)``, cast to that dtype.
+      tmin, tmax: scalars or ``(N,)``, broadcast. ``tmin`` may be negative here (a
+        query that must see surfaces through its origin); ``tmin > tmax`` (see
+        :data:`EMPTY_TMIN`) is a ray that misses.
+
+    What bad values give is documented in :class:`Rays` (a NaN or zero ray misses).
+    """
     n = origins.shape[0]
     dtype = origins.dtype
-    obj = object.__new__(Rays)
-    object.__setattr__(obj, "origins", origins)
-    object.__setattr__(obj, "directions", directions.astype(dtype))
-    object.__setattr__(obj, "tmin", jnp.broadcast_to(jnp.asarray(tmin, dtype), (n,)))
-    object.__setattr__(obj, "tmax", jnp.broadcast_to(jnp.asarray(tmax, dtype), (n,)))
-    return obj
+    return unchecked(Rays, origins=origins, directions=directions.astype(dtype),
+                     tmin=jnp.broadcast_to(jnp.asarray(tmin, dtype), (n,)),
+                     tmax=jnp.broadcast_to(jnp.asarray(tmax, dtype), (n,)))

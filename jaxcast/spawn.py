@@ -58,8 +58,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .accel.base import is_accelerator
 from .query import Hits
-from .rays import Rays, make_rays
+from .rays import Rays, unchecked_rays
 
 __all__ = ["spawn", "SPAWN_ULPS"]
 
@@ -98,7 +99,7 @@ def _check(rays: Any, hits: Any, directions: Any, accel: Any, tmax: Any):
                 raise ValueError(
                     f"directions must be finite and non-zero where a ray hit: {int(bad.sum())} "
                     f"rows are not (first: row {int(np.flatnonzero(bad)[0])})")
-    if accel is not None and not hasattr(getattr(accel, "triangles", None), "coords"):
+    if accel is not None and not is_accelerator(accel):
         raise ValueError(
             f"accel must be a jaxcast accelerator (BVH, BruteForce, ...) or None, got "
             f"{type(accel).__name__}")
@@ -211,7 +212,7 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
     # Misses: the empty interval [1, 0], which every query reports as a miss.
     tmin_out = jnp.where(hit, jnp.zeros((n_rays,), dtype), 1)
     tmax_out = jnp.where(hit, tmax, 0)
-    return make_rays(origins, w, tmin_out, tmax_out)
+    return unchecked_rays(origins, w, tmin_out, tmax_out)
 
 
 _spawn_jit = jax.jit(_spawn_impl, static_argnames=("point_from_ray",))

@@ -57,7 +57,7 @@ from trimesh import caching
 from . import query
 from .accel import BVH
 from .geometry import Mesh, float_dtype
-from .rays import make_rays
+from .rays import unchecked_rays
 
 __all__ = ["RayMeshIntersector", "BUCKETS", "CHUNK"]
 
@@ -165,7 +165,7 @@ class RayMeshIntersector:
             live = np.zeros(size, bool)
             o[:m], d[:m], live[:m] = mapped[start:start + m], unit[start:start + m], valid[start:start + m]
             d[~live] = (0.0, 0.0, 1.0)
-            rays = make_rays(jnp.asarray(o, a["dtype"]), jnp.asarray(d, a["dtype"]),
+            rays = unchecked_rays(jnp.asarray(o, a["dtype"]), jnp.asarray(d, a["dtype"]),
                              tmin=jnp.asarray(np.where(live, 0.0, 1.0), a["dtype"]),
                              tmax=jnp.asarray(np.where(live, np.inf, 0.0), a["dtype"]))
             out = fn(a["bvh"], rays)
@@ -313,10 +313,9 @@ class RayMeshIntersector:
             m = min(CHUNK, mapped.shape[0] - start)
             p = np.tile(a["pad_point"], (_bucket(m), 1))
             p[:m] = mapped[start:start + m]
-            i, u = query._contains_votes_jit(a["bvh"], jnp.asarray(p, a["dtype"]), max_hits=max_hits,
-                                             kernel="watertight", pool_size=query.DEFAULT_POOL_SIZE)
-            inside.append(np.asarray(i)[:m])
-            undecided.append(np.asarray(u)[:m])
+            votes = query.containment(a["bvh"], jnp.asarray(p, a["dtype"]), max_hits=max_hits)
+            inside.append(np.asarray(votes.inside)[:m])
+            undecided.append(np.asarray(votes.undecided)[:m])
         return np.concatenate(inside), np.concatenate(undecided)
 
     # --- copying and pickling, as trimesh's embree engine ---------------------------

@@ -160,7 +160,7 @@ def test_meshes_of_similar_size_share_one_compiled_query():
     (different triangle count, different tree) reuses the compiled program."""
     import trimesh
 
-    from jaxcast import query
+    from jaxcast.query import casting
 
     a = trimesh.creation.icosphere(subdivisions=3)  # 1280 faces
     b = trimesh.Trimesh(a.vertices * [1.0, 0.8, 1.2], a.faces[:1100], process=False)
@@ -171,8 +171,8 @@ def test_meshes_of_similar_size_share_one_compiled_query():
     o = rng.normal(size=(257, 3)) * 3
     rays = jc.Rays(o, -o)
     jc.closest_hit(bvh_a, rays)
-    before = query._closest_hit._cache_size()
+    before = casting._closest_hit._cache_size()
     hits = jc.closest_hit(bvh_b, rays)
-    assert query._closest_hit._cache_size() == before
+    assert casting._closest_hit._cache_size() == before
     ref = jc.closest_hit(jc.BruteForce.build(jc.Mesh.from_trimesh(b)), rays)
     np.testing.assert_array_equal(np.asarray(hits.prim), np.asarray(ref.prim))

@@ -352,7 +352,7 @@ def test_lane_refill_prefix_count_is_exact_cumsum(lanes):
     """The refill's block-matrix prefix count must equal cumsum for every pool size,
     including sizes that are not multiples of its 32-lane blocks and pools deep enough
     to recurse twice."""
-    from jaxcast.query import _running_count
+    from jaxcast.query.driver import _running_count
 
     mask = np.random.default_rng(lanes).random(lanes) < 0.4
     np.testing.assert_array_equal(np.asarray(_running_count(mask)), np.cumsum(mask))

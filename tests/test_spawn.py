@@ -169,7 +169,7 @@ def test_spawn_is_jittable_vmappable_and_has_no_nan_gradients(fandisk_bvh, fandi
     jitted = jax.jit(lambda r, h: jc.spawn(r, h, w, accel=fandisk_bvh))(rays, hits)
     np.testing.assert_array_equal(np.asarray(eager.origins), np.asarray(jitted.origins))
     # vmap over an extra axis (two batches).
-    from jaxcast.rays import make_rays
+    from jaxcast.rays import unchecked_rays
 
     stack = lambda x: jnp.stack([x, x])  # noqa: E731
     rr = jax.tree_util.tree_map(stack, rays)
@@ -179,7 +179,7 @@ def test_spawn_is_jittable_vmappable_and_has_no_nan_gradients(fandisk_bvh, fandi
 
     def loss(origins):
         r = jc.Rays(origins, jnp.asarray(d)) if not isinstance(origins, jax.core.Tracer) else \
-            make_rays(origins, jnp.asarray(d))
+            unchecked_rays(origins, jnp.asarray(d))
         h = jc.closest_hit(fandisk_bvh, r)
         return jnp.sum(jc.spawn(r, h, w, accel=fandisk_bvh).origins)
 

@@ -1,22 +1,11 @@
-"""What every accelerator provides, and the triangle test they all share.
+"""The contract every accelerator fulfils, and the triangle test they all share.
 
-An accelerator is a pytree of fixed-size arrays built on the host. The queries in
-:mod:`jaxcast.query` drive its traversal through three methods, each over a batch of
-lanes (one ray per lane):
-
-* ``traversal_init(lanes) -> state``: per-lane traversal state (a pytree of arrays).
-* ``traversal_step(state, lanes, acc, acc_state, kernel) -> (state, acc_state)``: one
-  loop iteration. Candidate triangles go through :func:`test_triangles`, which runs the
-  kernel and hands the hits to the query's accumulator ``acc``.
-* ``traversal_active(state) -> (P,) bool``: lanes with work left.
-* ``traversal_restart(state, mask, lanes) -> state`` (optional): lanes in ``mask``
-  start over with new rays ``lanes`` (the lane pool refills finished lanes). Without
-  it the driver selects a fresh ``traversal_init`` state; accelerators that keep big
-  per-lane buffers (a stack) define it to reset only their counters.
-
-The accumulator decides what a query keeps (closest hit, any hit, k nearest) and tells
-traversal how far a ray still needs to look (``acc.limit``); traversal never needs to
-know which query it serves.
+An accelerator is a pytree of fixed-size arrays built on the host. It subclasses
+:class:`Accelerator` and is a :func:`~jaxcast._pytree.pytree_dataclass`; the queries in
+:mod:`jaxcast.query` drive its traversal through the ``traversal_*`` methods, each over
+a batch of lanes (one ray per lane), and never need to know which structure they run
+on. What differs between queries is the accumulator (:class:`Accumulator`): what a
+lane keeps, and how far it still needs to look.
 """
 
 from __future__ import annotations
@@ -30,8 +19,8 @@ import jax.numpy as jnp
 from .. import kernels
 from ..geometry import TriangleTable
 
-__all__ = ["Accumulator", "BuildInfo", "test_triangles", "triangle_distance", "gather_rows",
-           "select_lanes"]
+__all__ = ["Accelerator", "is_accelerator", "Accumulator", "BuildInfo", "test_triangles",
+           "triangle_distance", "gather_rows", "select_lanes", "array_bytes"]
 
 
 def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -57,6 +46,72 @@ class Accumulator(Protocol):
 
     def done(self, state: Any) -> jax.Array:
         """``(P,)`` lanes whose answer is final (any-hit found something)."""
+
+
+class Accelerator:
+    """Base class of every acceleration structure.
+
+    Required (each structure defines them):
+
+    * ``triangles``: a :class:`~jaxcast.geometry.TriangleTable`, the triangles in the
+      structure's own row order with their input face indices.
+    * ``build(mesh, ...)`` (classmethod): build on the host from a :class:`~jaxcast.Mesh`.
+    * ``traversal_init(lanes) -> state``: per-lane traversal state (a pytree of
+      ``(P, ...)`` arrays) for the rays of ``lanes``.
+    * ``traversal_step(state, lanes, acc, acc_state, kernel) -> (state, acc_state)``:
+      one loop iteration. Candidate triangles go through :func:`test_triangles`, which
+      runs the kernel and hands the hits to the query's accumulator ``acc``.
+    * ``traversal_active(state) -> (P,) bool``: lanes with work left.
+
+    Defaulted here (override where the structure knows better):
+
+    * :meth:`traversal_restart`: lanes in ``mask`` start over with new rays.
+    * :meth:`traversal_view`: the arrays the jitted queries receive.
+    * :meth:`refit`, :attr:`nbytes`, :attr:`stats`.
+    """
+
+    triangles: TriangleTable
+
+    def traversal_init(self, lanes: kernels.RayLanes) -> Any:
+        raise NotImplementedError
+
+    def traversal_step(self, state: Any, lanes: kernels.RayLanes, acc: "Accumulator",
+                       acc_state: Any, kernel: str) -> tuple[Any, Any]:
+        raise NotImplementedError
+
+    def traversal_active(self, state: Any) -> jax.Array:
+        raise NotImplementedError
+
+    def traversal_restart(self, state: Any, mask: jax.Array, lanes: kernels.RayLanes) -> Any:
+        """Lanes ``mask`` start over with the rays of ``lanes``; the others keep
+        ``state``. By default a fresh :meth:`traversal_init` state is selected into
+        them; structures that keep big per-lane buffers (a stack) reset only counters."""
+        return select_lanes(mask, self.traversal_init(lanes), state)
+
+    def traversal_view(self) -> "Accelerator":
+        """What the jitted queries receive. By default the accelerator itself; a
+        structure may pad its arrays to size buckets (so meshes of similar size share
+        compiled programs) and drop what traversal does not read."""
+        return self
+
+    def refit(self, vertices: Any) -> "Accelerator":
+        """The same structure over moved vertices ``(V, 3)``; jittable, differentiable."""
+        raise NotImplementedError(f"{type(self).__name__} cannot be refit; build it again")
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the arrays traversal reads."""
+        return array_bytes(self.traversal_view())
+
+    @property
+    def stats(self) -> dict:
+        """Build time (s), memory (bytes) and shape of the structure."""
+        return {**self.info.as_dict(), "nbytes": self.nbytes}
+
+
+def is_accelerator(x: Any) -> bool:
+    """``x`` is a jaxcast acceleration structure."""
+    return isinstance(x, Accelerator)
 
 
 def gather_rows(table: jax.Array, index: jax.Array) -> jax.Array:

@@ -13,13 +13,13 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, array_bytes, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, test_triangles
 
 __all__ = ["BruteForce"]
 
 
 @pytree_dataclass
-class BruteForce:
+class BruteForce(Accelerator):
     """All triangles in input order; traversal tests ``per_step`` of them per iteration.
 
     Attributes:
@@ -43,12 +43,8 @@ class BruteForce:
         faces = jnp.asarray(mesh.faces)
         coords = jnp.asarray(mesh.vertices, float_dtype(mesh.vertices))[faces].reshape(-1, 9)
         table = TriangleTable(coords=coords, prim=jnp.arange(mesh.num_faces, dtype=jnp.int32))
-        obj = object.__new__(cls)
-        for k, v in dict(triangles=table, faces=faces, num_vertices=mesh.num_vertices,
-                         per_step=int(per_step),
-                         info=BuildInfo(time.perf_counter() - t0)).items():
-            object.__setattr__(obj, k, v)
-        return obj
+        return cls(triangles=table, faces=faces, num_vertices=mesh.num_vertices,
+                   per_step=int(per_step), info=BuildInfo(time.perf_counter() - t0))
 
     def refit(self, vertices: Any) -> "BruteForce":
         """The same triangles over moved vertices ``(V, 3)``; jittable, differentiable."""

@@ -59,9 +59,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import kernels
-from .._pytree import pytree_dataclass, static_field
+from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, array_bytes, gather_rows, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, gather_rows, test_triangles
 
 __all__ = ["BSP", "painter_order", "SPLITTERS"]
 
@@ -323,7 +323,7 @@ def _build(polys: np.ndarray, splitter: str, eps: float, candidates: int, seed: 
 
 
 @pytree_dataclass
-class BSP:
+class BSP(Accelerator):
     """A binary space partition over 2D segments or 3D triangles.
 
     Build with :meth:`BSP.build`; order with :func:`painter_order`; for 3D trees, cast
@@ -394,8 +394,7 @@ class BSP:
         extent = float(np.abs(flat).max())
         margin = 2 * eps + 64 * float(np.finfo(dtype).eps) * max(extent, diameter)
         i32 = lambda a: jnp.asarray(np.asarray(a, np.int32))  # noqa: E731
-        obj = object.__new__(cls)
-        fields = dict(
+        obj = cls(
             fragments=jnp.asarray(host["fragments"], dtype),
             source=i32(host["source"]),
             fragment_node=i32(host["fragment_node"]),
@@ -409,13 +408,12 @@ class BSP:
             dim=int(polys.shape[-1]),
             depth=int(host["depth"]),
             max_node_fragments=int(host["node_count"].max()),
+            info=None,
         )
-        for k, v in fields.items():
-            object.__setattr__(obj, k, v)
         jax.block_until_ready(obj.fragments)
         seconds = time.perf_counter() - t0
         m = int(host["source"].size)
-        object.__setattr__(obj, "info", BuildInfo(seconds, (
+        return replace(obj, info=BuildInfo(seconds, (
             ("splitter", splitter),
             ("inputs", host["inputs"]),
             ("degenerate", host["degenerate"]),
@@ -426,7 +424,6 @@ class BSP:
             ("max_node_fragments", int(host["node_count"].max())),
             ("tolerance", eps),
         )))
-        return obj
 
     # --- views -----------------------------------------------------------------------
     @property

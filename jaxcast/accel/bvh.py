@@ -35,7 +35,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, array_bytes, gather_rows, triangle_distance
+from .base import Accelerator, BuildInfo, array_bytes, gather_rows, triangle_distance
 
 __all__ = ["BVH"]
 
@@ -283,7 +283,7 @@ def _refit_bounds(coords, children, leaf_rows, levels, xp=jnp):
 
 
 @pytree_dataclass
-class BVH:
+class BVH(Accelerator):
     """A binary SAH bounding volume hierarchy over a triangle mesh.
 
     Build with :meth:`BVH.build`; query with :func:`jaxcast.closest_hit`,
@@ -355,15 +355,12 @@ class BVH:
         children = jnp.asarray(children)
         leaf_rows = jnp.asarray(leaf_rows)
         levels = tuple(jnp.asarray(ids) for ids in levels)
-        obj = object.__new__(cls)
-        for k, v in dict(
+        return cls(
             triangles=TriangleTable(coords=coords, prim=jnp.asarray(prim)),
             node_bounds=bounds, node_children=children, faces=jnp.asarray(faces_sorted),
             leaf_rows=leaf_rows, levels=levels, num_vertices=num_vertices,
             stack_size=stack_size, leaf_size=leaf_size, info=info,
-        ).items():
-            object.__setattr__(obj, k, v)
-        return obj
+        )
 
     def refit(self, vertices: Any) -> "BVH":
         """The same tree over moved vertices: ``(V, 3)``, same count as the built mesh.

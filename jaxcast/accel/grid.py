@@ -48,7 +48,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, array_bytes, gather_rows, select_lanes, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, gather_rows, select_lanes, test_triangles
 
 __all__ = ["Grid", "default_resolution"]
 
@@ -216,7 +216,7 @@ def _resolution(resolution: Any, num_triangles: int, extent: np.ndarray) -> tupl
 
 # --- the grid ---------------------------------------------------------------------------
 @pytree_dataclass
-class Grid:
+class Grid(Accelerator):
     """A uniform voxel grid over a triangle mesh.
 
     Build with :meth:`Grid.build`; query with :func:`jaxcast.closest_hit`,
@@ -278,8 +278,7 @@ class Grid:
         np.cumsum(np.bincount(cell_id, minlength=num_cells), out=offsets[1:])
         dtype = float_dtype(mesh.vertices)
         coords = np.asarray(mesh.vertices, dtype)[faces].reshape(-1, 9)
-        obj = object.__new__(cls)
-        for k, v in dict(
+        obj = cls(
             triangles=TriangleTable(coords=jnp.asarray(coords),
                                     prim=jnp.arange(mesh.num_faces, dtype=jnp.int32)),
             cell_offsets=jnp.asarray(offsets.astype(np.int32)),
@@ -289,8 +288,7 @@ class Grid:
             faces=jnp.asarray(faces.astype(np.int32)), anchor=jnp.asarray(mesh.vertices),
             resolution=shape, num_vertices=mesh.num_vertices,
             cells_per_step=int(cells_per_step), info=None,
-        ).items():
-            object.__setattr__(obj, k, v)
+        )
         jax.block_until_ready(obj.cell_tris)
         seconds = time.perf_counter() - t0
         per_cell = np.diff(offsets)

@@ -43,7 +43,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, array_bytes, gather_rows, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, gather_rows, test_triangles
 from .grid import (check_mesh, check_overlap, check_refit_vertices, is_int, listing_margin,
                    scene_box, triangle_box_overlap)
 
@@ -143,7 +143,7 @@ def _build_tree(pts: np.ndarray, root_lo: np.ndarray, root_size: float, margin: 
 
 
 @pytree_dataclass
-class Octree:
+class Octree(Accelerator):
     """An octree over a triangle mesh (see this module's docstring for the layout).
 
     Build with :meth:`Octree.build`; query with :func:`jaxcast.closest_hit`,
@@ -203,8 +203,7 @@ class Octree:
         coords = np.asarray(mesh.vertices, dtype)[faces].reshape(-1, 9)
         root_code = 0 if depth > 0 else -1  # depth 0: the root is the only leaf
         root_box = np.concatenate([lo - margin, lo + size + margin])
-        obj = object.__new__(cls)
-        for k, v in dict(
+        obj = cls(
             triangles=TriangleTable(coords=jnp.asarray(coords),
                                     prim=jnp.arange(mesh.num_faces, dtype=jnp.int32)),
             node_cube=jnp.asarray(cube, dtype), node_children=jnp.asarray(children),
@@ -216,8 +215,7 @@ class Octree:
             # Each internal level replaces one entry by at most eight.
             stack_size=7 * max(int(depth), 1) + 1,
             num_vertices=mesh.num_vertices, info=None,
-        ).items():
-            object.__setattr__(obj, k, v)
+        )
         jax.block_until_ready(obj.leaf_tris)
         seconds = time.perf_counter() - t0
         per_leaf = np.diff(offsets)

@@ -1,0 +1,168 @@
+"""The lane-pool driver every query runs through, and the argument checks they share.
+
+A query is an accumulator (what to keep of what a lane meets, see
+:mod:`jaxcast.query.accumulators`) driven through an accelerator's traversal step (see
+:class:`jaxcast.accel.base.Accelerator`). :func:`trace` runs it for a whole batch in one
+``while_loop`` over a fixed pool of ``pool_size`` lanes that are refilled from the
+queue as they finish (every :data:`STEPS_PER_REFILL` steps), so a slow ray holds up
+only its lane.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import kernels
+from ..accel.base import is_accelerator, select_lanes
+from ..rays import EMPTY_TMAX, EMPTY_TMIN, Rays
+
+__all__ = ["DEFAULT_POOL_SIZE", "STEPS_PER_REFILL", "trace", "ray_table", "check_query",
+           "check_positive_int"]
+
+DEFAULT_POOL_SIZE = 2048
+# Traversal steps between lane refills: a refill costs about a third of a step, and a
+# lane that finishes between refills idles for the remaining steps (measurements in
+# benchmarks/README.md).
+STEPS_PER_REFILL = 4
+
+
+def check_positive_int(name: str, value: Any) -> int:
+    """``value`` as an ``int`` >= 1, else ``ValueError`` naming ``name`` (``bool`` is
+    rejected)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def check_query(accel: Any, kernel: str | None, pool_size: Any) -> int:
+    """The checks every query makes at the API boundary; returns ``pool_size``."""
+    if not is_accelerator(accel):
+        raise ValueError(
+            f"accel must be a jaxcast accelerator (BVH, BruteForce, Grid, Octree, BSP), "
+            f"got {type(accel).__name__}; build one with jc.BVH.build(mesh)")
+    if kernel is not None:
+        kernels.check_kernel(kernel)
+    return check_positive_int("pool_size", pool_size)
+
+
+def check_rays(rays: Any) -> Rays:
+    if not isinstance(rays, Rays):
+        raise ValueError(
+            f"rays must be a jaxcast.Rays, got {type(rays).__name__}; "
+            "build one with jc.Rays(origins, directions)")
+    return rays
+
+
+def compute_dtype(accel: Any, x: Any) -> np.dtype:
+    """The dtype a query of ``x`` (rays or points) against ``accel`` computes in."""
+    return jnp.result_type(x.dtype, accel.triangles.coords.dtype)
+
+
+def ray_table(accel: Any, rays: Rays) -> jax.Array:
+    """``(N, 8)`` rows ``ox oy oz dx dy dz tmin tmax`` in the compute dtype, no gradient."""
+    dtype = compute_dtype(accel, rays)
+    cols = [rays.origins, rays.directions, rays.tmin[:, None], rays.tmax[:, None]]
+    return jax.lax.stop_gradient(jnp.concatenate([c.astype(dtype) for c in cols], axis=1))
+
+
+def _ray_lanes(table: jax.Array, ids: jax.Array) -> kernels.RayLanes:
+    """Lanes for rays ``ids``; ids ``>= N`` get an empty interval (they finish at once)."""
+    n = table.shape[0]
+    live = ids < n
+    row = table.at[jnp.minimum(ids, n - 1).astype(jnp.uint32)].get(mode="promise_in_bounds")
+    tmin = jnp.where(live, row[:, 6], EMPTY_TMIN)
+    tmax = jnp.where(live, row[:, 7], EMPTY_TMAX)
+    return kernels.prepare_lanes(row[:, 0:3], row[:, 3:6], tmin, tmax)
+
+
+def _running_count(mask: jax.Array) -> jax.Array:
+    """``(P,)`` int32 inclusive prefix count of a ``(P,)`` bool mask (``cumsum``).
+
+    As triangular matrix products over blocks of 32 lanes, then recursively over the
+    blocks' totals; exact in float32 for pools below 2**24 lanes. XLA's CPU backend
+    lowers ``cumsum`` to reduce-windows that cost about 5% of a traversal iteration.
+    """
+    return _prefix_sum(mask.astype(jnp.float32)).astype(jnp.int32)
+
+
+def _prefix_sum(x: jax.Array, block: int = 32) -> jax.Array:
+    # HIGHEST: accelerators may otherwise run float32 products in TF32 or bfloat16,
+    # which are exact only for small integers.
+    dot = functools.partial(jnp.matmul, precision=jax.lax.Precision.HIGHEST)
+    p = x.shape[0]
+    if p <= block:
+        return dot(x, jnp.triu(jnp.ones((p, p), x.dtype)))
+    m = -(-p // block)
+    within = dot(jnp.pad(x, (0, m * block - p)).reshape(m, block), jnp.triu(jnp.ones((block, block), x.dtype)))
+    totals = within[:, -1]
+    before = _prefix_sum(totals, block) - totals
+    return (within + before[:, None]).reshape(-1)[:p]
+
+
+def trace(accel: Any, table: jax.Array, acc: Any, kernel: str, pool_size: int,
+          lanes_for=_ray_lanes) -> Any:
+    """Run accumulator ``acc`` for every row of ``table`` (one ray per row, see
+    :func:`ray_table`).
+
+    A fixed pool of lanes is refilled as rays finish ("persistent" traversal, Aila and
+    Laine 2009): a lane whose ray is done takes the next ray from the queue, so one
+    slow ray does not hold up a whole batch.
+
+    Args:
+      accel: the accelerator (its traversal arrays; no gradient flows through them).
+      table: ``(N, C)`` per-query rows, ``N >= 1``.
+      acc: the accumulator.
+      kernel: the triangle test (static), handed to the traversal step.
+      pool_size: lanes traced at once (static).
+      lanes_for: ``(table, ids) -> lanes`` for the rows ``ids`` (``(P,)``; an id ``>= N``
+        must give a lane with nothing to do).
+
+    Returns:
+      The accumulator state of every row, leading axis ``N``.
+    """
+    accel = jax.lax.stop_gradient(accel)
+    n = table.shape[0]
+    p = int(min(pool_size, n))
+    ids = jnp.arange(p, dtype=jnp.int32)
+    lanes = lanes_for(table, ids)
+    state = accel.traversal_init(lanes)
+    acc_state = acc.init(lanes)
+    out = jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), acc_state)
+
+    def cond(carry):
+        return jnp.any(carry[0] < n)
+
+    def body(carry):
+        ids, nxt, state, acc_state, out = carry
+        # Lanes that finished last iteration write their answers and take the next
+        # rays in the queue. Deciding this from the carried state (not from this
+        # iteration's fresh results) keeps the expensive tests single-use, so XLA does
+        # not fuse copies of them into the refill. Refilling every iteration is cheaper
+        # than deciding when to: a lax.cond around it cost more than the refill.
+        finished = (ids < n) & ~(accel.traversal_active(state) & ~acc.done(acc_state))
+        out = jax.tree_util.tree_map(
+            lambda o, x: o.at[jnp.where(finished, ids, n)].set(x, mode="drop"), out, acc_state)
+        count = _running_count(finished)  # its last entry is the number finished
+        ids = jnp.where(finished, jnp.minimum(nxt + count - 1, n), ids)
+        nxt = jnp.minimum(nxt + count[-1], n)
+        # The lanes' ray constants are recomputed from the ray table at each refill:
+        # cheaper than carrying (and copying) them through the loop.
+        lanes = lanes_for(table, ids)
+        state = accel.traversal_restart(state, finished, lanes)
+        acc_state = select_lanes(finished, acc.init(lanes), acc_state)
+        # The steps run in an inner loop, so each step's results still reach the next
+        # step through a loop carry (see the BVH's traversal_step), with the lanes'
+        # constants computed once for all of them.
+        def step(_, c):
+            return accel.traversal_step(c[0], lanes, acc, c[1], kernel)
+
+        state, acc_state = jax.lax.fori_loop(0, STEPS_PER_REFILL, step, (state, acc_state))
+        return ids, nxt, state, acc_state, out
+
+    carry = (ids, jnp.int32(p), state, acc_state, out)
+    return jax.lax.while_loop(cond, body, carry)[-1]

@@ -1,0 +1,200 @@
+"""How queries are dispatched: per-accelerator traversal views kept while the
+accelerator lives, and per-device execution of rays sharded along the ray axis.
+
+Sharded rays run under ``shard_map``: each device traverses its own rays with the
+accelerator's traversal arrays replicated (once per accelerator and mesh), and results
+come back sharded the same way. On one process the rays are dealt round-robin over the
+devices first, so each device gets its share of the busy part of an image.
+"""
+
+from __future__ import annotations
+
+import functools
+import weakref
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = ["dispatch", "traversal_view", "is_traced"]
+
+
+def _batch_sharding(batch: Any):
+    """``(mesh, axis)`` when a batch (rays, or points: a pytree whose leaves share the
+    leading axis ``N``) is split over several devices along that axis by a
+    ``NamedSharding`` (and evenly divisible), else None.
+
+    Concrete arrays tell their sharding directly. Traced ones (inside a caller's
+    ``jit`` or ``grad``) carry it in their type only on a mesh with ``Explicit`` axes;
+    there the mesh is abstract, and the query must go through ``shard_map``, since
+    XLA will not partition its gathers implicitly. Traced rays on ``Auto`` axes run as
+    one program that XLA partitions.
+    """
+    x = jax.tree_util.tree_leaves(batch)[0]
+    if isinstance(x, jax.core.Tracer):
+        sharding = getattr(jax.typeof(x), "sharding", None)
+    else:
+        sharding = getattr(x, "sharding", None)
+    if not isinstance(sharding, jax.sharding.NamedSharding) or sharding.mesh.size < 2:
+        return None
+    spec = tuple(sharding.spec) + (None,) * 2
+    axis = spec[0]
+    if axis is None or any(a is not None for a in spec[1:2]):
+        return None
+    names = axis if isinstance(axis, tuple) else (axis,)
+    shards = int(np.prod([sharding.mesh.shape[a] for a in names]))
+    if shards < 2 or x.shape[0] % shards:
+        return None
+    return sharding.mesh, axis
+
+
+def is_traced(tree: Any) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
+
+
+def _kept_while_alive(cache: dict, accel: Any, key: Any, make) -> Any:
+    """``make()``, computed once per ``key`` and kept until ``accel`` is collected."""
+    value = cache.get(key)
+    if value is None:
+        value = make()
+        cache[key] = value
+        weakref.finalize(accel, cache.pop, key, None)
+    return value
+
+
+_VIEWS: dict[int, Any] = {}
+
+
+def traversal_view(accel: Any) -> Any:
+    """What the jitted queries receive: the accelerator's padded traversal arrays when it
+    offers them (so similar meshes share compiled programs), else the accelerator.
+
+    Views of concrete accelerators are kept while the accelerator lives, so repeated
+    queries do not pay for the padding copy again.
+    """
+    from ..accel.base import Accelerator
+
+    if type(accel).traversal_view is Accelerator.traversal_view:
+        return accel  # the default view is the accelerator itself: nothing to keep
+    make = accel.traversal_view
+    if is_traced(accel):
+        return make()
+
+    def concrete_view():
+        # Concrete arrays even while a caller's jit traces (the accelerator is then a
+        # closed-over constant): a traced view must not outlive the trace.
+        with jax.ensure_compile_time_eval():
+            return make()
+
+    return _kept_while_alive(_VIEWS, accel, id(accel), concrete_view)
+
+
+def dispatch(impl, accel: Any, batch: Any, **static) -> Any:
+    """``impl(view, batch, **static)``, per device when the batch (rays or points) is
+    sharded along its leading axis.
+
+    Sharded batches run under ``shard_map``: each device traverses its own part with the
+    accelerator replicated, and results come back sharded the same way. Anything else
+    (one device, or values inside a caller's ``jit``) runs as one program.
+    """
+    original, accel = accel, traversal_view(accel)
+    split = _batch_sharding(batch)
+    if split is None:
+        return impl(accel, batch, **static)
+    mesh, axis = split
+    count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    fn = _sharded_query(impl, mesh, axis, tuple(sorted(static.items())), count)
+    if isinstance(mesh, jax.sharding.AbstractMesh):  # traced batch: shard_map replicates
+        return fn(accel, batch)
+    return fn(_replicated(original, accel, mesh), batch)
+
+
+_REPLICAS: dict[tuple[int, Any], Any] = {}
+
+
+def _single_process(mesh) -> bool:
+    if isinstance(mesh, jax.sharding.AbstractMesh):  # no devices to ask
+        return jax.process_count() == 1
+    return all(d.process_index == jax.process_index() for d in mesh.devices.flat)
+
+
+def _replicated(accel: Any, view: Any, mesh: Any) -> Any:
+    """``view`` (the traversal arrays of ``accel``) on every device of ``mesh``.
+
+    Kept while the accelerator lives, so repeated queries do not copy the arrays again.
+    Built from each process's own copy, so it also works with ``mesh`` spanning several
+    processes (every process must hold the same accelerator, as it does when each
+    builds it from the same mesh).
+    """
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    def put(x):
+        if isinstance(x, jax.core.Tracer):  # inside a caller's jit: a sharding constraint
+            return jax.device_put(x, sharding)
+        if not isinstance(x, jax.Array) or x.sharding.is_equivalent_to(sharding, x.ndim):
+            return x
+        if _single_process(mesh):
+            return jax.device_put(x, sharding)
+        host = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: host[index])
+
+    if is_traced(view):
+        return jax.tree_util.tree_map(put, view)
+    return _kept_while_alive(_REPLICAS, accel, (id(accel), mesh),
+                             lambda: jax.tree_util.tree_map(put, view))
+
+
+@functools.lru_cache(maxsize=64)
+def _sharded_query(impl, mesh, axis, static: tuple, count: int):
+    """One jitted ``shard_map`` of a query per (query, mesh, axis, static arguments,
+    ray count).
+
+    On a mesh of this process's devices, rays are dealt out round-robin before tracing:
+    device ``r`` of ``k`` traces rays ``r, r + k, r + 2k, ...`` of every shard, and the
+    results go back to where their rays came from. A shard of an image would otherwise
+    hold, say, all of its top rows; where those hit more than the bottom rows, one
+    device traces on while the others idle. Dealing costs two ``all_to_all``
+    exchanges, the rays and the results (measured in benchmarks/README.md).
+    """
+    P = jax.sharding.PartitionSpec
+    kwargs = dict(static)
+    names = axis if isinstance(axis, tuple) else (axis,)
+    k = int(np.prod([mesh.shape[a] for a in names]))
+    # Every shard must split into k equal hands. Across processes the exchange goes over
+    # the network: with two processes on this machine it cost more than it gained.
+    deal = count % (k * k) == 0 and _single_process(mesh)
+
+    def exchange(x):
+        # (B, ...) -> (k, B/k, ...): part j goes to device j; what comes back is stacked
+        # by sender.
+        x = x.reshape((k, x.shape[0] // k) + x.shape[1:])
+        return jax.lax.all_to_all(x, axis, 0, 0, tiled=True).reshape((-1,) + x.shape[2:])
+
+    def dealt(x):  # rows q*k + r of each shard go to device r
+        b = x.shape[0]
+        return exchange(x.reshape((b // k, k) + x.shape[1:]).swapaxes(0, 1).reshape(x.shape))
+
+    def undealt(x):  # inverse of dealt
+        b = x.shape[0]
+        return exchange(x).reshape((k, b // k) + x.shape[1:]).swapaxes(0, 1).reshape(x.shape)
+
+    def per_device(accel, rays):
+        if not deal:
+            return impl(accel, rays, **kwargs)
+        out = impl(accel, jax.tree_util.tree_map(dealt, rays), **kwargs)
+        return jax.tree_util.tree_map(undealt, out)
+
+    def run(accel, rays):
+        if isinstance(mesh, jax.sharding.AbstractMesh):
+            # Traced rays whose parts are placed differently (say, sharded origins and
+            # closed-over directions) are brought to the ray-axis sharding first.
+            rays = jax.tree_util.tree_map(
+                lambda x: jax.sharding.reshard(x, jax.sharding.NamedSharding(
+                    mesh, P(axis, *(None,) * (x.ndim - 1)))), rays)
+        return jax.shard_map(
+            per_device, mesh=mesh,
+            in_specs=(jax.tree_util.tree_map(lambda _: P(), accel),
+                      jax.tree_util.tree_map(lambda _: P(axis), rays)),
+            out_specs=P(axis), check_vma=False)(accel, rays)
+
+    return jax.jit(run)
