@@ -24,7 +24,7 @@ import numpy as np
 
 import jaxcast as jc
 from jaxcast.geometry import default_scene_path
-from jaxcast.render.painter import rasterize_in_order, render_painter
+from jaxcast.renderer.painter import rasterize_in_order, render_painter
 
 
 def dense_soup(n: int, seed: int = 0) -> np.ndarray:

@@ -5,7 +5,7 @@ starting from a wrong guess, Adam (written out below; optax would do the same) m
 the light to minimize the mean squared difference between the rendered and the target
 image. ``jax.value_and_grad`` differentiates through ``jc.render``: the gradient flows
 through the Lambert term (direction and inverse-square distance to the light); shadow
-visibility is boolean and contributes no gradient (see ``jaxcast.render.effects``).
+visibility is boolean and contributes no gradient (see ``jaxcast.renderer.effects``).
 
     python examples/fit_light.py                      # 48 x 48, 300 steps, about a minute
     python examples/fit_light.py --steps 20 --size 32 --out fit-out
@@ -27,7 +27,7 @@ import trimesh
 from PIL import Image
 
 import jaxcast as jc
-from jaxcast.render.shading import to_uint8
+from jaxcast.renderer.shading import to_uint8
 
 
 def make_scene() -> jc.Scene:

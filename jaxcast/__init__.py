@@ -16,7 +16,7 @@ from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containme
 from .rays import Camera, Rays
 from .relative import Frame
 from .spawn import spawn
-from .render import Material, PointLight, Scene, render  # the function shadows the subpackage name
+from .renderer import Material, PointLight, Scene, render
 
 __version__ = "0.1.0"
 

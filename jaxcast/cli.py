@@ -108,8 +108,8 @@ def render(args: argparse.Namespace) -> int:
 
     import jaxcast as jc
     from jaxcast.rays import unchecked_rays
-    from jaxcast.render.effects import EFFECTS, render_rays
-    from jaxcast.render.shading import to_uint8
+    from jaxcast.renderer.effects import EFFECTS, render_rays
+    from jaxcast.renderer.shading import to_uint8
 
     _enable_compilation_cache()
     path = args.mesh or jc.geometry.default_scene_path()

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxcast as jc
-from jaxcast.render.painter import render_painter
+from jaxcast.renderer.painter import render_painter
 from reference import brute_force, random_rays, random_soup
 
 

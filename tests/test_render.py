@@ -15,7 +15,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from jaxcast.render.scene import DEFAULT_BACKGROUND
+from jaxcast.renderer.scene import DEFAULT_BACKGROUND
 
 SIZE = 24
 GROUND_ALBEDO = (0.6, 0.6, 0.6)

@@ -1,4 +1,4 @@
-"""``jaxcast.render``: a ray-cast renderer whose compiled program holds only the effects
+"""``jaxcast.renderer``: a ray-cast renderer whose compiled program holds only the effects
 the scene calls for, and which is differentiable.
 
 Passes, each present only when the scene's static structure asks for it (Python
@@ -25,7 +25,7 @@ Colour of a visible point with albedo ``a``, unit normal ``n`` facing the ray::
 are shaded with lights, shadows and ambient, without AO (AO is a primary-only effect);
 at the last bounce a mirror is shaded as if diffuse. Rays that hit nothing get
 ``scene.background``. The image is linear RGB, not clipped (clipping would cut
-gradients); :func:`jaxcast.render.shading.to_uint8` clips and encodes for PNG.
+gradients); :func:`jaxcast.renderer.shading.to_uint8` clips and encodes for PNG.
 
 **Compaction of mirror rays.** Reflection rays are gathered from the pixels whose
 material has ``mirror > 0`` into a batch of ``capacity`` rays, traced, and scattered

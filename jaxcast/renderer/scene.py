@@ -1,4 +1,4 @@
-"""Scenes for :func:`jaxcast.render`: meshes with materials, point lights, effects.
+"""Scenes for :func:`jaxcast.render` (the function): meshes with materials, point lights, effects.
 
 A :class:`Scene` is a pytree. Its *leaves* are what one differentiates or varies
 inside ``jit``: light positions and intensities, material albedo and mirror weight,
