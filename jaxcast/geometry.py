@@ -19,7 +19,8 @@ import numpy as np
 
 from ._pytree import pytree_dataclass
 
-__all__ = ["Mesh", "load", "TriangleTable", "float_dtype", "default_scene_path"]
+__all__ = ["Mesh", "load", "TriangleTable", "float_dtype", "default_scene_path", "face_normal",
+           "unit_normal"]
 
 
 def float_dtype(*arrays: Any) -> np.dtype:
@@ -180,9 +181,39 @@ class TriangleTable:
     def size(self) -> int:
         return int(self.coords.shape[0])
 
+    def corners(self, rows: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``(v0, v1, v2)``, each ``rows.shape + (3,)``, of the triangles in ``rows``
+        (in range everywhere: one gather of the nine coordinates per row)."""
+        c = self.coords.at[rows.astype(jnp.uint32)].get(mode="promise_in_bounds")
+        return c[..., 0:3], c[..., 3:6], c[..., 6:9]
+
     def refit(self, vertices: Any, faces: Any) -> "TriangleTable":
         """The same rows over moved ``vertices`` ``(V, 3)``, row ``i`` being triangle
         ``faces[i]``; jittable and differentiable in ``vertices``."""
         dtype = float_dtype(vertices, self.coords)
         coords = jnp.asarray(vertices, dtype)[faces].reshape(-1, 9)
         return TriangleTable(coords=coords, prim=self.prim)
+
+
+def face_normal(v0: jax.Array, v1: jax.Array, v2: jax.Array) -> jax.Array:
+    """``(v1 - v0) x (v2 - v0)`` over ``(..., 3)`` corners: the unnormalized normal, of
+    length twice the area, oriented by the winding ``v0 -> v1 -> v2``."""
+    e1, e2 = v1 - v0, v2 - v0
+    return jnp.stack([e1[..., 1] * e2[..., 2] - e1[..., 2] * e2[..., 1],
+                      e1[..., 2] * e2[..., 0] - e1[..., 0] * e2[..., 2],
+                      e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]], axis=-1)
+
+
+def unit_normal(n: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(n / |n|, degenerate)`` for ``(..., 3)`` vectors; ``degenerate`` where ``n`` is
+    zero or not finite (the unit vector is then 0).
+
+    Scaled by the largest component first, so the squares of tiny normals (tiny
+    triangles) do not underflow; no NaN reaches values or gradients at zero.
+    """
+    scale = jnp.max(jnp.abs(n), axis=-1)
+    degenerate = ~(scale > 0) | ~jnp.isfinite(scale)
+    m = n / jnp.where(degenerate, 1, scale)[..., None]
+    sq = jnp.sum(m * m, axis=-1)
+    m = m * jax.lax.rsqrt(jnp.where(degenerate, 1, sq))[..., None]
+    return jnp.where(degenerate[..., None], 0, m), degenerate

@@ -44,7 +44,7 @@ import numpy as np
 
 from ._pytree import pytree_dataclass
 
-__all__ = ["KERNELS", "RayLanes", "prepare_lanes", "ray_box", "intersect", "gamma", "widen_boxes",
+__all__ = ["KERNELS", "RayLanes", "prepare_lanes", "ray_box", "intersect", "gamma", "slab_widening", "widen_boxes",
            "check_kernel"]
 
 KERNELS = ("watertight", "moller")
@@ -122,13 +122,19 @@ def prepare_lanes(origins: jax.Array, directions: jax.Array, tmin: jax.Array,
     )
 
 
+def slab_widening(dtype) -> float:
+    """Factor ``1 + 2 gamma_3`` the slab test's far distance is multiplied by, so that
+    rounding of the three slab distances can never cull a box the ray touches (pbrt)."""
+    return 1 + 2 * gamma(3, dtype)
+
+
 def ray_box(r: RayLanes, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, t_limit: jax.Array):
     """Conservative slab test of each lane's ray against one box per lane.
 
     Returns ``(hit, t_near)``: ``hit`` where the ray's ``[tmin, t_limit]`` overlaps the
     box. NaN anywhere yields a miss.
     """
-    widen = 1 + 2 * gamma(3, r.ox.dtype)
+    widen = slab_widening(r.ox.dtype)
     t0x, t1x = (lo_x - r.ox) * r.inv_x, (hi_x - r.ox) * r.inv_x
     t0y, t1y = (lo_y - r.oy) * r.inv_y, (hi_y - r.oy) * r.inv_y
     t0z, t1z = (lo_z - r.oz) * r.inv_z, (hi_z - r.oz) * r.inv_z

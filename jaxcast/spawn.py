@@ -59,16 +59,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .accel.base import is_accelerator
+from .geometry import face_normal, unit_normal
 from .query import Hits
-from .rays import Rays, unchecked_rays
+from .rays import EMPTY_TMAX, EMPTY_TMIN, Rays, unchecked_rays
 
 __all__ = ["spawn", "SPAWN_ULPS"]
 
 # Offset in units of eps * (largest coordinate of the triangle and the point). The
 # point's own error is below 3.5 such units (gamma_7 / eps) and the triangle test of the
-# new ray rounds by a few more. Measured on fandisk (200k rays per scale: random and
-# grazing directions down to exactly tangent, scales 1e-3, 1, 1e6, offset 1e6): 1 unit
-# gave no self-hit with either kernel, 0.5 gave a few. 16 leaves a margin of 16.
+# new ray rounds by a few more; 16 leaves a wide margin over the smallest offset that
+# gave no self-hit (measured in benchmarks/README.md, spawned rays).
 SPAWN_ULPS = 16
 
 
@@ -182,12 +182,7 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
         p_sg = jax.lax.stop_gradient(p)
         tri_sg = coords.astype(dtype)[jnp.where(hit, row, 0)]
         s0, s1, s2 = tri_sg[:, 0:3], tri_sg[:, 3:6], tri_sg[:, 6:9]
-        n = jnp.cross(s1 - s0, s2 - s0)
-        n_scale = _max_abs(n)
-        degenerate = ~(n_scale > 0) | ~jnp.isfinite(n_scale)
-        # Scale before normalizing: the cross product of tiny edges underflows its squares.
-        n = n / jnp.where(degenerate, 1, n_scale)[:, None]
-        n = n / jnp.where(degenerate, 1, jnp.linalg.norm(n, axis=-1))[:, None]
+        n, degenerate = unit_normal(face_normal(s0, s1, s2))
         # A zero-area triangle has no normal (and is never hit by the kernels; it can be
         # the smooth fallback's triangle): move back against the incoming ray.
         back = -jax.lax.stop_gradient(d_in) / jnp.linalg.norm(
@@ -209,9 +204,9 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
         jnp.isfinite(o), o, 0)))
     n_rays = o.shape[0]
     tmax = jnp.broadcast_to(jnp.asarray(tmax, dtype), (n_rays,))
-    # Misses: the empty interval [1, 0], which every query reports as a miss.
-    tmin_out = jnp.where(hit, jnp.zeros((n_rays,), dtype), 1)
-    tmax_out = jnp.where(hit, tmax, 0)
+    # Misses: an empty interval, which every query reports as a miss.
+    tmin_out = jnp.where(hit, jnp.zeros((n_rays,), dtype), EMPTY_TMIN)
+    tmax_out = jnp.where(hit, tmax, EMPTY_TMAX)
     return unchecked_rays(origins, w, tmin_out, tmax_out)
 
 

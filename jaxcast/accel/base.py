@@ -15,12 +15,14 @@ from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import kernels
-from ..geometry import TriangleTable
+from ..geometry import Mesh, TriangleTable
 
 __all__ = ["Accelerator", "is_accelerator", "Accumulator", "BuildInfo", "test_triangles",
-           "triangle_distance", "gather_rows", "select_lanes", "array_bytes"]
+           "triangle_distance", "gather_rows", "select_lanes", "array_bytes", "check_int",
+           "check_choice", "check_build_mesh", "check_refit_vertices"]
 
 
 def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -107,6 +109,46 @@ class Accelerator:
     def stats(self) -> dict:
         """Build time (s), memory (bytes) and shape of the structure."""
         return {**self.info.as_dict(), "nbytes": self.nbytes}
+
+
+# --- checks of build and refit arguments, shared by every structure --------------------
+def check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
+    """``value`` as an ``int`` in ``[lo, hi]`` (``hi=None``: no upper bound), else
+    ``ValueError`` naming ``name`` and the range. ``bool`` is not an integer here."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if not ok or value < lo or (hi is not None and value > hi):
+        allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be an integer {allowed}, got {value!r}")
+    return int(value)
+
+
+def check_choice(name: str, value: Any, choices: tuple) -> Any:
+    """``value`` if it is one of ``choices``, else ``ValueError`` naming ``name``."""
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+    return value
+
+
+def check_build_mesh(mesh: Any) -> Mesh:
+    """A :class:`~jaxcast.Mesh` with concrete vertices, as host builds need."""
+    if not isinstance(mesh, Mesh):
+        raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}; "
+                         "wrap arrays with jc.Mesh(vertices, faces)")
+    if isinstance(mesh.vertices, jax.core.Tracer):
+        raise ValueError("mesh.vertices must be concrete to build; inside jit, use refit")
+    return mesh
+
+
+def check_refit_vertices(vertices: Any, num_vertices: int) -> Any:
+    """``vertices`` of shape ``(num_vertices, 3)``, finite where concrete."""
+    if not hasattr(vertices, "shape"):
+        vertices = np.asarray(vertices)
+    if tuple(vertices.shape) != (num_vertices, 3):
+        raise ValueError(f"vertices must have shape ({num_vertices}, 3) like the built mesh, "
+                         f"got {tuple(vertices.shape)}")
+    if not isinstance(vertices, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(vertices))):
+        raise ValueError("vertices must be finite")
+    return vertices
 
 
 def is_accelerator(x: Any) -> bool:

@@ -62,11 +62,11 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import Accelerator, BuildInfo, array_bytes, gather_rows, test_triangles
+from .stack import NO_NODE, read_slot, write_slot
 
 __all__ = ["BSP", "painter_order", "SPLITTERS"]
 
 SPLITTERS = ("first", "random", "sampled")
-_EMPTY = np.int32(np.iinfo(np.int32).max)  # "no node": the lane has nothing left to visit
 # Painter's stack holds visit entries (node id >= 0) and emit entries ``-2 - fragment``.
 _EMIT_CHUNK = 8  # fragments a node emits per loop iteration (more: it re-queues itself)
 
@@ -428,11 +428,11 @@ class BSP(Accelerator):
     # --- views -----------------------------------------------------------------------
     @property
     def num_fragments(self) -> int:
-        return int(self.fragments.shape[0])
+        return self.source.size
 
     @property
     def num_nodes(self) -> int:
-        return int(self.node_plane.shape[0])
+        return self.node_count.size
 
     @property
     def triangles(self) -> TriangleTable:
@@ -475,7 +475,7 @@ class BSP(Accelerator):
         )
 
     def traversal_active(self, st: dict) -> jax.Array:
-        return (st["node"] != _EMPTY) | (st["row"] < st["row_end"])
+        return (st["node"] != NO_NODE) | (st["row"] < st["row_end"])
 
     def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
         """One iteration: test one fragment of the current node (if any) and, at the
@@ -497,7 +497,7 @@ class BSP(Accelerator):
         queue_free = row >= row_end
         done = acc.done(acc_state)
 
-        valid = node != _EMPTY
+        valid = node != NO_NODE
         safe = jnp.where(valid, node, 0)
         plane = gather_rows(self.node_plane, safe)
         nx, ny, nz, off = plane[..., 0], plane[..., 1], plane[..., 2], plane[..., 3]
@@ -540,31 +540,24 @@ class BSP(Accelerator):
         push = expand & go_f & go_b
 
         pop = expand & ~any_child
-        top = jnp.maximum(sp - 1, 0)[..., None]
-        popped = jnp.where(sp > 0, jnp.take_along_axis(stack, top, axis=-1)[..., 0], _EMPTY)
-        popped_lo = jnp.take_along_axis(stack_lo, top, axis=-1)[..., 0]
-        popped_hi = jnp.take_along_axis(stack_hi, top, axis=-1)[..., 0]
+        popped = jnp.where(sp > 0, read_slot(stack, sp - 1), NO_NODE)
+        popped_lo = read_slot(stack_lo, sp - 1)
+        popped_hi = read_slot(stack_hi, sp - 1)
         descend = expand & any_child
         node = jnp.where(descend, near, jnp.where(pop, popped, node))
         lo = jnp.where(descend, near_lo, jnp.where(pop, popped_lo, lo))
         hi = jnp.where(descend, near_hi, jnp.where(pop, popped_hi, hi))
         sp = sp - (pop & (sp > 0)).astype(jnp.int32)
-        slot = jnp.where(push, sp, stack.shape[-1])  # out of range: dropped
-        stack = _put_along_last(stack, slot, far)
-        stack_lo = _put_along_last(stack_lo, slot, far_lo)
-        stack_hi = _put_along_last(stack_hi, slot, far_hi)
+        stack = write_slot(stack, push, sp, far)
+        stack_lo = write_slot(stack_lo, push, sp, far_lo)
+        stack_hi = write_slot(stack_hi, push, sp, far_hi)
         sp = sp + push.astype(jnp.int32)
 
-        node = jnp.where(done, _EMPTY, node)
+        node = jnp.where(done, NO_NODE, node)
         row_end = jnp.where(done, row, row_end)
         return dict(node=node, lo=lo, hi=hi, stack=stack, stack_lo=stack_lo, stack_hi=stack_hi,
                     sp=sp, row=row, row_end=row_end), acc_state
 
-
-def _put_along_last(a: jax.Array, index: jax.Array, value: jax.Array) -> jax.Array:
-    """``a[p, index[p]] = value[p]`` for ``a`` of shape ``(P, S)``; indices >= S drop."""
-    lanes = jnp.arange(a.shape[0])
-    return a.at[lanes, index].set(value, mode="drop")
 
 
 # --- painter's order ------------------------------------------------------------------------

@@ -33,9 +33,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import kernels
+from .._shapes import bucket, pad_rows
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import Accelerator, BuildInfo, array_bytes, gather_rows, triangle_distance
+from .stack import NO_NODE, read_slot, write_slot
 
 __all__ = ["BVH"]
 
@@ -45,7 +47,6 @@ _LEAF_SHIFT = MAX_LEAF_SIZE.bit_length() - 1
 _QUEUE_BITS = _LEAF_SHIFT + 1
 _QUEUE_COUNT = np.int32((1 << _QUEUE_BITS) - 1)
 MAX_FACES = 2**31 // (1 << _QUEUE_BITS) - 1
-_EMPTY = np.int32(np.iinfo(np.int32).max)  # "no node": the lane has nothing left to visit
 
 
 def _leaf_code(start: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -393,11 +394,7 @@ class BVH(Accelerator):
         never referenced. Differentiable (padding is a concatenation).
         """
         def pad(x, fill):
-            rows = 1 << max(int(x.shape[0]) - 1, 0).bit_length()
-            if rows == x.shape[0]:
-                return x
-            filler = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, x.dtype)
-            return jnp.concatenate([x, filler])
+            return pad_rows(x, bucket(x.shape[0]), fill)
 
         triangles = TriangleTable(coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
         return replace(self, triangles=triangles, node_bounds=pad(self.node_bounds, jnp.nan),
@@ -422,7 +419,7 @@ class BVH(Accelerator):
     # --- traversal -----------------------------------------------------------------
     # Per-lane state:
     #   node      internal node index, leaf code (< 0) waiting for the triangle queue, or
-    #             _EMPTY when the lane has nothing left to visit
+    #             NO_NODE when the lane has nothing left to visit
     #   near0, near1  entry distances of node's two children (inf: missed), computed
     #             in the previous iteration; valid when ``tested``. Two arrays, not one
     #             (P, 2): XLA emits a stacked pair as an interleaved, slower fusion
@@ -449,7 +446,7 @@ class BVH(Accelerator):
         )
 
     def traversal_active(self, st: dict) -> jax.Array:
-        return (st["node"] != _EMPTY) | ((st["queue"] & _QUEUE_COUNT) != 0) | (st["tri_t"] < jnp.inf)
+        return (st["node"] != NO_NODE) | ((st["queue"] & _QUEUE_COUNT) != 0) | (st["tri_t"] < jnp.inf)
 
     def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
         # The stack needs no reset (sp = 0 empties it), so its buffer is never copied.
@@ -486,7 +483,7 @@ class BVH(Accelerator):
         queue_free = (queue & _QUEUE_COUNT) == 0
 
         # Step through the tree with the child distances found last iteration.
-        is_internal = (node >= 0) & (node != _EMPTY)
+        is_internal = (node >= 0) & (node != NO_NODE)
         decide = is_internal & st["tested"]
         near0, near1 = st["near0"], st["near1"]
         # A missed child is stored as inf. Not re-pruned with the latest hit: that
@@ -513,29 +510,21 @@ class BVH(Accelerator):
         # lane pushes or pops, never both, so the top to pop can be read after the
         # push: the scatter is then the old stack's only reader and updates it in
         # place, where reading first made XLA copy the stack twice per step.
-        stack = _put_along_last(stack, jnp.where(push, sp, self.stack_size), second)
-        lane = jnp.arange(sp.shape[0], dtype=jnp.uint32)
-        top = stack.at[lane, jnp.maximum(sp - 1, 0).astype(jnp.uint32)].get(mode="promise_in_bounds")
-        popped = jnp.where(sp > 0, top, _EMPTY)
+        stack = write_slot(stack, push, sp, second)
+        popped = jnp.where(sp > 0, read_slot(stack, sp - 1), NO_NODE)
         node = jnp.where(swap, second, jnp.where(pop, popped, cur))
         sp = sp - (pop & (sp > 0)).astype(jnp.int32) + push.astype(jnp.int32)
 
         # A lane whose answer is final (any-hit) stops here.
-        node = jnp.where(done, _EMPTY, node)
+        node = jnp.where(done, NO_NODE, node)
         queue = jnp.where(done, 0, queue)
         tri_t = jnp.where(done, jnp.inf, tri_t)
 
         # Test the children of the new node; used next iteration.
-        is_internal = (node >= 0) & (node != _EMPTY)
+        is_internal = (node >= 0) & (node != NO_NODE)
         b = gather_rows(self.node_bounds, jnp.where(is_internal, node, 0))
         h0, n0 = kernels.ray_box(lanes, *(b[..., k] for k in range(6)), limit)
         h1, n1 = kernels.ray_box(lanes, *(b[..., k] for k in range(6, 12)), limit)
         return dict(node=node, near0=jnp.where(h0, n0, jnp.inf), near1=jnp.where(h1, n1, jnp.inf),
                     tested=is_internal, stack=stack, sp=sp, queue=queue, tri_t=tri_t,
                     tri_row=tri_row), acc_state
-
-
-def _put_along_last(a: jax.Array, index: jax.Array, value: jax.Array) -> jax.Array:
-    """``a[p, index[p]] = value[p]`` for ``a`` of shape ``(P, S)``; indices >= S drop."""
-    lanes = jnp.arange(a.shape[0])
-    return a.at[lanes, index].set(value, mode="drop")

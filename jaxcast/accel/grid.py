@@ -48,142 +48,14 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, gather_rows, select_lanes, test_triangles
+from .base import (BuildInfo, check_build_mesh, check_int, gather_rows, select_lanes,
+                   test_triangles)
+from .cells import CellListed, check_overlap, list_cells, listing_margin, scene_box
 
 __all__ = ["Grid", "default_resolution"]
 
 MAX_RESOLUTION = 1024
 MAX_CELLS = 2**27  # offsets alone are then 512 MiB
-OVERLAP_TESTS = ("triangle", "box")
-_PAIR_CHUNK = 1 << 22  # (cell, triangle) candidate pairs tested at once on the host
-
-
-# --- host-side helpers shared with the octree -----------------------------------------
-def is_int(x: Any) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool)
-
-
-def check_mesh(mesh: Any) -> None:
-    if not isinstance(mesh, Mesh):
-        raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
-    if isinstance(mesh.vertices, jax.core.Tracer):
-        raise ValueError("mesh.vertices must be concrete to build; inside jit, use refit")
-
-
-def check_overlap(overlap: Any) -> str:
-    if overlap not in OVERLAP_TESTS:
-        raise ValueError(f"overlap must be one of {OVERLAP_TESTS}, got {overlap!r}")
-    return overlap
-
-
-def scene_box(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo, hi)`` of triangle points ``(F, 3, 3)``, flat axes padded to a thin slab
-    (1e-3 of the largest extent, or 1 for a scene that is a single point), so every
-    cell has a positive size."""
-    lo, hi = pts.min(axis=(0, 1)), pts.max(axis=(0, 1))
-    extent = hi - lo
-    thinnest = 1e-3 * extent.max() if extent.max() > 0 else 1.0
-    pad = np.maximum(thinnest - extent, 0) / 2
-    return lo - pad, hi + pad
-
-
-def listing_margin(lo: np.ndarray, hi: np.ndarray, cell: np.ndarray) -> float:
-    """How far (scene units) cells are grown for listing: 1e-3 of the smallest cell, and
-    at least 2^-16 (about 128 float32 ulps) of the largest coordinate magnitude."""
-    scale = float(max(np.abs(lo).max(), np.abs(hi).max(), (hi - lo).max()))
-    return float(max(1e-3 * cell.min(), 2.0**-16 * scale))
-
-
-def triangle_box_overlap(v0, v1, v2, center, half) -> np.ndarray:
-    """Separating-axis test of triangles against axis-aligned boxes, pairwise.
-
-    Akenine-Möller, "Fast 3D Triangle-Box Overlap Testing" (JGT 2001): the box's three
-    face normals, the triangle's normal and the nine edge-cross-axis products. All
-    arguments ``(K, 3)`` float64; returns ``(K,)`` bool. Closed boxes: touching counts.
-    Degenerate triangles are tested as the segment or point they are.
-    """
-    a, b, c = v0 - center, v1 - center, v2 - center
-    sep = np.zeros(a.shape[0], bool)
-    for k in range(3):  # box face normals
-        sep |= (np.minimum(np.minimum(a[:, k], b[:, k]), c[:, k]) > half[:, k])
-        sep |= (np.maximum(np.maximum(a[:, k], b[:, k]), c[:, k]) < -half[:, k])
-    edges = (b - a, c - b, a - c)
-    normal = np.cross(edges[0], edges[1])
-    r = (np.abs(normal) * half).sum(axis=1)
-    sep |= np.abs((normal * a).sum(axis=1)) > r
-    for e in edges:
-        for k in range(3):
-            # axis = unit_k x e
-            axis = np.zeros_like(e)
-            i, j = (k + 1) % 3, (k + 2) % 3
-            axis[:, i] = -e[:, j]
-            axis[:, j] = e[:, i]
-            pa, pb, pc = (axis * a).sum(1), (axis * b).sum(1), (axis * c).sum(1)
-            rad = (np.abs(axis) * half).sum(axis=1)
-            sep |= (np.minimum(np.minimum(pa, pb), pc) > rad) | (np.maximum(np.maximum(pa, pb), pc) < -rad)
-    return ~sep
-
-
-def list_cells(pts: np.ndarray, lower: np.ndarray, cell: np.ndarray, shape, margin: float,
-               overlap: str):
-    """Every (cell, triangle) pair where the triangle overlaps the cell grown by ``margin``.
-
-    ``pts``: ``(F, 3, 3)`` float64; cells of size ``cell`` from ``lower``, ``shape``
-    cells per axis. Returns ``(cell_id (R,) int64, tri (R,) int64)`` sorted by cell id,
-    triangles ascending within a cell. Vectorized over pairs, in chunks of about 4M
-    candidate pairs so thin triangles across big grids stay within memory.
-    """
-    n = np.asarray(shape, np.int64)
-    lo_i = np.clip(np.floor((pts.min(axis=1) - margin - lower) / cell), 0, n - 1).astype(np.int64)
-    hi_i = np.clip(np.floor((pts.max(axis=1) + margin - lower) / cell), 0, n - 1).astype(np.int64)
-    size = hi_i - lo_i + 1  # (F, 3)
-    count = size.prod(axis=1)
-    ends = np.cumsum(count)
-    cells_out, tris_out = [], []
-    start = 0
-    while start < count.size:
-        # Triangles [start, stop): about _PAIR_CHUNK candidate pairs, at least one triangle.
-        base = ends[start - 1] if start else 0
-        stop = max(int(np.searchsorted(ends, base + _PAIR_CHUNK, side="right")), start + 1)
-        tri = np.repeat(np.arange(start, stop), count[start:stop])
-        local = np.arange(tri.size) - np.repeat(ends[start:stop] - count[start:stop] - base, count[start:stop])
-        sx, sy = size[tri, 0], size[tri, 1]
-        ijk = lo_i[tri] + np.stack([local % sx, (local // sx) % sy, local // (sx * sy)], axis=1)
-        if overlap == "triangle":
-            center = lower + (ijk + 0.5) * cell
-            half = np.broadcast_to(cell / 2 + margin, center.shape)
-            keep = triangle_box_overlap(pts[tri, 0], pts[tri, 1], pts[tri, 2], center, half)
-            tri, ijk = tri[keep], ijk[keep]
-        cells_out.append(ijk[:, 0] + n[0] * (ijk[:, 1] + n[1] * ijk[:, 2]))
-        tris_out.append(tri)
-        start = stop
-    cell_id = np.concatenate(cells_out)
-    tri = np.concatenate(tris_out)
-    order = np.argsort(cell_id, kind="stable")
-    return cell_id[order], tri[order]
-
-
-def check_refit_vertices(vertices: Any, num_vertices: int, anchor: Any, margin: Any, what: str):
-    """Shape check and, for concrete vertices, the refit bound (see ``Grid.refit``)."""
-    if not hasattr(vertices, "shape"):
-        vertices = np.asarray(vertices)
-    if tuple(vertices.shape) != (num_vertices, 3):
-        raise ValueError(f"vertices must have shape ({num_vertices}, 3) like the built mesh, "
-                         f"got {tuple(vertices.shape)}")
-    if isinstance(vertices, jax.core.Tracer) or isinstance(anchor, jax.core.Tracer):
-        return vertices
-    v = np.asarray(vertices, np.float64)
-    if not np.all(np.isfinite(v)):
-        raise ValueError("vertices must be finite")
-    moved = float(np.abs(v - np.asarray(anchor, np.float64)).max()) if v.size else 0.0
-    allowed = 0.5 * float(margin)
-    if moved > allowed:
-        raise ValueError(
-            f"vertices moved up to {moved:.3g} from the built mesh, more than this {what}'s "
-            f"refit tolerance {allowed:.3g}: cell lists depend on positions, rebuild with "
-            f"{what}.build(jc.Mesh(vertices, faces))"
-        )
-    return vertices
 
 
 def default_resolution(num_triangles: int, extent: np.ndarray) -> tuple:
@@ -197,45 +69,38 @@ def default_resolution(num_triangles: int, extent: np.ndarray) -> tuple:
 def _resolution(resolution: Any, num_triangles: int, extent: np.ndarray) -> tuple:
     if resolution is None:
         return default_resolution(num_triangles, extent)
-    if is_int(resolution):
+    if isinstance(resolution, (int, np.integer)):
         # An int is the cell count along the longest axis; the others follow with
         # near-cubic cells.
-        if not 1 <= resolution <= MAX_RESOLUTION:
-            raise ValueError(f"resolution must be in [1, {MAX_RESOLUTION}], got {resolution!r}")
+        resolution = check_int("resolution", resolution, 1, MAX_RESOLUTION)
         per_unit = resolution / extent.max()
         return tuple(int(x) for x in np.clip(np.round(extent * per_unit), 1, resolution))
     try:
         res = tuple(resolution)
     except TypeError:
         raise ValueError(f"resolution must be None, an int or (nx, ny, nz), got {resolution!r}") from None
-    if len(res) != 3 or not all(is_int(r) and 1 <= r <= MAX_RESOLUTION for r in res):
-        raise ValueError(
-            f"resolution must be None, an int or three ints in [1, {MAX_RESOLUTION}], got {resolution!r}")
-    return tuple(int(r) for r in res)
+    if len(res) != 3:
+        raise ValueError(f"resolution must be None, an int or three ints, got {resolution!r}")
+    return tuple(check_int(f"resolution[{axis}]", r, 1, MAX_RESOLUTION) for axis, r in enumerate(res))
 
 
 # --- the grid ---------------------------------------------------------------------------
 @pytree_dataclass
-class Grid(Accelerator):
+class Grid(CellListed):
     """A uniform voxel grid over a triangle mesh.
 
     Build with :meth:`Grid.build`; query with :func:`jaxcast.closest_hit`,
     :func:`jaxcast.any_hit`. The layout is described in this module's docstring.
     """
 
-    triangles: TriangleTable
+    # Besides the fields of CellListed (triangles, margin, faces, anchor):
     cell_offsets: jax.Array
     cell_tris: jax.Array
     lower: jax.Array
     upper: jax.Array
     cell_size: jax.Array
-    margin: jax.Array
-    faces: jax.Array
-    anchor: jax.Array
     resolution: tuple = static_field()
-    num_vertices: int = static_field()
     cells_per_step: int = static_field()
-    info: BuildInfo = static_field()
 
     @classmethod
     def build(cls, mesh: Mesh, resolution: Any = None, *, overlap: str = "triangle",
@@ -256,10 +121,9 @@ class Grid(Accelerator):
 
         Raises ``ValueError`` naming the argument for bad parameters.
         """
-        check_mesh(mesh)
+        check_build_mesh(mesh)
         check_overlap(overlap)
-        if not is_int(cells_per_step) or not 1 <= cells_per_step <= 8:
-            raise ValueError(f"cells_per_step must be an integer in [1, 8], got {cells_per_step!r}")
+        cells_per_step = check_int("cells_per_step", cells_per_step, 1, 8)
         t0 = time.perf_counter()
         verts = np.asarray(mesh.vertices, np.float64)
         faces = np.asarray(mesh.faces)
@@ -303,32 +167,6 @@ class Grid(Accelerator):
             ("overlap", overlap),
         ))
         return replace(obj, info=info)
-
-    def refit(self, vertices: Any) -> "Grid":
-        """The same cell lists over moved vertices ``(V, 3)``; jittable, differentiable.
-
-        Cell lists depend on where triangles are, so a refit is only correct while no
-        vertex moves farther than half the listing margin (``stats["margin"] / 2``, a
-        small fraction of a cell) from where it was at build time: enough for
-        gradients with respect to vertex positions (hit attributes then carry
-        gradients to ``vertices``), not for animation. Concrete vertices that move
-        farther raise ``ValueError`` (rebuild instead); traced vertices cannot be
-        checked, and moving them farther may miss hits.
-        """
-        vertices = check_refit_vertices(vertices, self.num_vertices, self.anchor, self.margin, "Grid")
-        return replace(self, triangles=self.triangles.refit(vertices, self.faces))
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes of the arrays traversal reads (cell lists, triangles, grid box)."""
-        return array_bytes((self.cell_offsets, self.cell_tris, self.triangles, self.lower,
-                            self.upper, self.cell_size))
-
-    @property
-    def stats(self) -> dict:
-        """Build time (s), memory (bytes), resolution and list sizes."""
-        return {**self.info.as_dict(), "nbytes": self.nbytes, "margin": float(self.margin),
-                "nbytes_with_refit_data": array_bytes(self)}
 
     def __repr__(self) -> str:
         return (f"Grid(triangles={self.triangles.size}, resolution={self.resolution}, "

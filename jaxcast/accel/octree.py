@@ -15,7 +15,7 @@ array                  shape, dtype        meaning
 ``node_cube``          (I, 4) float        low corner ``x y z`` and edge length
 ``node_children``      (I, 8) int32        octant ``bx + 2 by + 4 bz``: ``>= 0``
                                            internal node, ``< 0`` leaf ``-1 - leaf``,
-                                           ``EMPTY`` (int32 max) absent
+                                           ``NO_NODE`` (int32 max) absent
 ``leaf_offsets``       (L+1,) int32        CSR offsets into ``leaf_tris``
 ``leaf_tris``          (R,) int32          triangle rows, leaf after leaf
 ``triangles``          (F, 9), (F,)        triangles in input face order
@@ -43,14 +43,13 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, gather_rows, test_triangles
-from .grid import (check_mesh, check_overlap, check_refit_vertices, is_int, listing_margin,
-                   scene_box, triangle_box_overlap)
+from .base import BuildInfo, check_build_mesh, check_int, gather_rows, test_triangles
+from .stack import NO_NODE, read_slot
+from .cells import CellListed, check_overlap, listing_margin, scene_box, triangle_box_overlap
 
 __all__ = ["Octree", "default_max_depth"]
 
 MAX_DEPTH = 20
-EMPTY = np.int32(np.iinfo(np.int32).max)
 _POPS_PER_STEP = 3  # stack entries a lane may skip (or pop) in one iteration
 # Octant bits in child order: bit 0 x, bit 1 y, bit 2 z.
 _OCTANTS = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)], np.int64)
@@ -105,7 +104,7 @@ def _build_tree(pts: np.ndarray, root_lo: np.ndarray, root_size: float, margin: 
             break
         split_ids = np.flatnonzero(split)
         cubes.append(np.concatenate([level_lo[split_ids], np.full((split_ids.size, 1), size)], axis=1))
-        children_rows.append(np.full((split_ids.size, 8), EMPTY, np.int64))
+        children_rows.append(np.full((split_ids.size, 8), NO_NODE, np.int64))
         n_internal += split_ids.size
         # Pairs of split nodes against each of their eight octants.
         sel = split[pair_node]
@@ -133,7 +132,7 @@ def _build_tree(pts: np.ndarray, root_lo: np.ndarray, root_size: float, margin: 
     if n_internal == 0:
         # The root is a leaf; keep one unreachable internal node so arrays are never empty.
         cubes.append(np.concatenate([root_lo, [root_size]])[None])
-        children_rows.append(np.full((1, 8), EMPTY, np.int64))
+        children_rows.append(np.full((1, 8), NO_NODE, np.int64))
     cube = np.concatenate(cubes)
     children = np.concatenate(children_rows).astype(np.int32)
     counts = np.concatenate(leaf_counts)
@@ -143,26 +142,21 @@ def _build_tree(pts: np.ndarray, root_lo: np.ndarray, root_size: float, margin: 
 
 
 @pytree_dataclass
-class Octree(Accelerator):
+class Octree(CellListed):
     """An octree over a triangle mesh (see this module's docstring for the layout).
 
     Build with :meth:`Octree.build`; query with :func:`jaxcast.closest_hit`,
     :func:`jaxcast.any_hit`.
     """
 
-    triangles: TriangleTable
+    # Besides the fields of CellListed (triangles, margin, faces, anchor):
     node_cube: jax.Array
     node_children: jax.Array
     leaf_offsets: jax.Array
     leaf_tris: jax.Array
     root_box: jax.Array
-    margin: jax.Array
-    faces: jax.Array
-    anchor: jax.Array
     root_code: int = static_field()
     stack_size: int = static_field()
-    num_vertices: int = static_field()
-    info: BuildInfo = static_field()
 
     @classmethod
     def build(cls, mesh: Mesh, max_depth: int | None = None, leaf_size: int = 8, *,
@@ -179,14 +173,12 @@ class Octree(Accelerator):
 
         Raises ``ValueError`` naming the argument for bad parameters.
         """
-        check_mesh(mesh)
+        check_build_mesh(mesh)
         check_overlap(overlap)
         if max_depth is None:
             max_depth = default_max_depth(mesh.num_faces)
-        if not is_int(max_depth) or not 0 <= max_depth <= MAX_DEPTH:
-            raise ValueError(f"max_depth must be None or an integer in [0, {MAX_DEPTH}], got {max_depth!r}")
-        if not is_int(leaf_size) or leaf_size < 1:
-            raise ValueError(f"leaf_size must be a positive integer, got {leaf_size!r}")
+        max_depth = check_int("max_depth", max_depth, 0, MAX_DEPTH)
+        leaf_size = check_int("leaf_size", leaf_size, 1)
         t0 = time.perf_counter()
         verts = np.asarray(mesh.vertices, np.float64)
         faces = np.asarray(mesh.faces)
@@ -233,29 +225,6 @@ class Octree(Accelerator):
         ))
         return replace(obj, info=info)
 
-    def refit(self, vertices: Any) -> "Octree":
-        """The same tree over moved vertices ``(V, 3)``; jittable, differentiable.
-
-        As for :meth:`jaxcast.Grid.refit`: leaf lists depend on positions, so only
-        moves up to half the listing margin (``stats["margin"] / 2``) keep it correct
-        (enough for gradients); concrete vertices that move farther raise
-        ``ValueError`` (rebuild instead), traced ones are not checked.
-        """
-        vertices = check_refit_vertices(vertices, self.num_vertices, self.anchor, self.margin, "Octree")
-        return replace(self, triangles=self.triangles.refit(vertices, self.faces))
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes of the arrays traversal reads (nodes, leaf lists, triangles)."""
-        return array_bytes((self.node_cube, self.node_children, self.leaf_offsets, self.leaf_tris,
-                            self.triangles, self.root_box))
-
-    @property
-    def stats(self) -> dict:
-        """Build time (s), memory (bytes) and tree shape."""
-        return {**self.info.as_dict(), "nbytes": self.nbytes, "margin": float(self.margin),
-                "nbytes_with_refit_data": array_bytes(self)}
-
     def __repr__(self) -> str:
         s = self.info.as_dict() if self.info else {}
         return (f"Octree(triangles={self.triangles.size}, depth={s.get('depth')}, "
@@ -269,7 +238,7 @@ class Octree(Accelerator):
                     stack_t=jnp.zeros(p + (self.stack_size,), lanes.ox.dtype))
 
     def traversal_active(self, st: dict) -> jax.Array:
-        return (st["node"] != EMPTY) | (st["row"] < st["row_end"]) | (st["sp"] > 0)
+        return (st["node"] != NO_NODE) | (st["row"] < st["row_end"]) | (st["sp"] > 0)
 
     def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
         """Lanes in ``mask`` start over with rays ``lanes``; the stacks are left as they
@@ -281,7 +250,7 @@ class Octree(Accelerator):
         b = self.root_box
         hit, _ = kernels.ray_box(lanes, b[0], b[1], b[2], b[3], b[4], b[5], lanes.tmax)
         zero = jnp.zeros(lanes.ox.shape, jnp.int32)
-        return dict(node=jnp.where(hit, jnp.int32(self.root_code), EMPTY), sp=zero, row=zero,
+        return dict(node=jnp.where(hit, jnp.int32(self.root_code), NO_NODE), sp=zero, row=zero,
                     row_end=zero)
 
     def _octant_entries(self, node: jax.Array, lanes: kernels.RayLanes, limit: jax.Array):
@@ -309,7 +278,7 @@ class Octree(Accelerator):
             far = jnp.where(upper, jnp.maximum(t1, t3)[:, None], jnp.maximum(t0, t2)[:, None])
             t_near = jnp.maximum(t_near, near)
             t_far = far if t_far is None else jnp.minimum(t_far, far)
-        t_far = t_far * (1 + 2 * kernels.gamma(3, lanes.ox.dtype))
+        t_far = t_far * kernels.slab_widening(lanes.ox.dtype)
         return t_near <= jnp.minimum(t_far, limit[:, None]), t_near
 
     def traversal_step(self, st: dict, lanes: kernels.RayLanes, acc, acc_state, kernel: str):
@@ -325,21 +294,19 @@ class Octree(Accelerator):
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
 
-        is_internal = (node >= 0) & (node != EMPTY)
+        is_internal = (node >= 0) & (node != NO_NODE)
         is_leaf = node < 0
         safe = jnp.where(is_internal, node, 0)
         kids = gather_rows(self.node_children, safe)  # (P, 8)
         hits, t_near = self._octant_entries(safe, lanes, limit)
-        ok = hits & (kids != EMPTY)
+        ok = hits & (kids != NO_NODE)
         keys = jnp.where(ok, t_near, jnp.inf)
-        codes = jnp.where(ok, kids, EMPTY)
+        codes = jnp.where(ok, kids, NO_NODE)
         # Entry order of the octants. XLA's sort is never fused, so its operands are
-        # computed once per element; a rank count or sorting network written as
-        # elementwise ops got fused into its consumers and the octant slab tests
-        # re-evaluated 8-64 times over (1-7 ms a step instead of about 0.2). The sort
-        # also carries the codes, so the stack writes below read sorted, materialized
-        # arrays: computed from the unsorted ones, the scatter's operands re-ran the
-        # octant tests per element in scalar code (277 of 490 us a step).
+        # computed once per element, where a rank count written as elementwise ops is
+        # fused into its consumers and re-evaluates the octant slab tests many times
+        # over. The sort also carries the codes, so the stack writes below read sorted,
+        # materialized arrays (see benchmarks/README.md, octree step).
         keys, codes = jax.lax.sort((keys, codes), dimension=1, num_keys=1)
         count = jnp.sum(keys < jnp.inf, axis=-1, dtype=jnp.int32)
         descend = is_internal & (count > 0)
@@ -362,19 +329,18 @@ class Octree(Accelerator):
         node = jnp.where(descend, nearest, node)
         # Pop after an internal node the ray leaves at once or a loaded leaf; entries
         # the ray enters beyond the nearest hit so far are skipped (several per step).
-        want = (is_internal & ~descend) | load | (node == EMPTY)
-        node = jnp.where(want, EMPTY, node)
+        want = (is_internal & ~descend) | load | (node == NO_NODE)
+        node = jnp.where(want, NO_NODE, node)
         for _ in range(_POPS_PER_STEP):
             take = want & (sp > 0)
-            top = jnp.maximum(sp - 1, 0)[:, None]
-            code = jnp.take_along_axis(stack, top, axis=-1)[:, 0]
-            t_top = jnp.take_along_axis(stack_t, top, axis=-1)[:, 0]
+            code = read_slot(stack, sp - 1)
+            t_top = read_slot(stack_t, sp - 1)
             sp = sp - take.astype(jnp.int32)
             use = take & (t_top <= limit)
             node = jnp.where(use, code, node)
             want = want & ~use
         # A lane whose answer is final (any-hit) stops here.
-        node = jnp.where(done, EMPTY, node)
+        node = jnp.where(done, NO_NODE, node)
         sp = jnp.where(done, 0, sp)
         row_end = jnp.where(done, row, row_end)
         return dict(node=node, stack=stack, stack_t=stack_t, sp=sp, row=row,

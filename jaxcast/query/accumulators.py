@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import face_normal
+
 __all__ = ["ClosestAccumulator", "AnyAccumulator", "KNearestAccumulator", "DEDUP_ULPS",
            "coordinate_scale"]
 
@@ -82,8 +84,7 @@ class KNearestAccumulator:
 
     def __init__(self, k: int, triangles, scale: jax.Array):
         self.k = int(k)
-        self.coords = triangles.coords
-        self.prim = triangles.prim
+        self.triangles = triangles
         self.scale = scale
 
     def init(self, lanes):
@@ -102,15 +103,10 @@ class KNearestAccumulator:
 
     def update(self, state, hit, t, row):
         k = self.k
-        c = self.coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
-        c = c.astype(t.dtype)
-        e1 = [c[..., 3 + i] - c[..., i] for i in range(3)]
-        e2 = [c[..., 6 + i] - c[..., i] for i in range(3)]
-        nx = e1[1] * e2[2] - e1[2] * e2[1]
-        ny = e1[2] * e2[0] - e1[0] * e2[2]
-        nz = e1[0] * e2[1] - e1[1] * e2[0]
-        facing = jnp.sign(nx * state["dx"] + ny * state["dy"] + nz * state["dz"]).astype(jnp.int8)
-        prim = self.prim.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+        n = face_normal(*(c.astype(t.dtype) for c in self.triangles.corners(row)))
+        facing = jnp.sign(n[..., 0] * state["dx"] + n[..., 1] * state["dy"]
+                          + n[..., 2] * state["dz"]).astype(jnp.int8)
+        prim = self.triangles.prim.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
 
         st, srow, sprim, sface = state["t"], state["row"], state["prim"], state["facing"]
         t_ = t[..., None]

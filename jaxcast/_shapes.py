@@ -1,0 +1,22 @@
+"""Size buckets: compiled programs are specialised to array shapes, so batches and
+tables are padded up to a few sizes instead of compiling for each."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["bucket", "pad_rows"]
+
+
+def bucket(n: int, smallest: int = 1) -> int:
+    """The smallest power of two ``>= max(n, smallest)``."""
+    return 1 << (max(int(n), int(smallest), 1) - 1).bit_length()
+
+
+def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:
+    """``x`` with rows of ``fill`` appended up to ``rows`` (differentiable: a concatenation)."""
+    if rows == x.shape[0]:
+        return x
+    filler = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, x.dtype)
+    return jnp.concatenate([x, filler])
