@@ -35,6 +35,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
+from . import bvh_host
 from .base import BuildInfo, array_bytes, gather_rows, triangle_distance
 
 __all__ = ["BVH"]
@@ -209,7 +210,9 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
 def _flatten(nodes: dict, leaf_size: int):
     """Depth-first numbering of internal nodes and their child codes.
 
-    Returns ``(children (I, 2) int32, leaf_rows (I, 2, L) int32, depth (I,) int64)``.
+    Returns ``(children (I, 2) int32, leaf_rows (I, 2, L) int32, depth (I,) int64,
+    node (I,) int64)``: ``node`` is each depth-first internal node's id in ``nodes``
+    (``-1`` for the root made up over a single leaf).
     """
     left, right = nodes["left"], nodes["right"]
     internal = left >= 0
@@ -220,7 +223,7 @@ def _flatten(nodes: dict, leaf_size: int):
                               _leaf_code(np.zeros(1), np.ones(1))[0]]], dtype=np.int32)
         rows = np.full((1, 2, leaf_size), -1, dtype=np.int32)
         rows[0, 0, : nodes["count"][0]] = np.arange(nodes["count"][0])
-        return children, rows, np.zeros(1, dtype=np.int64)
+        return children, rows, np.zeros(1, dtype=np.int64), np.full(1, -1, np.int64)
     # Subtree sizes in internal nodes, children before parents (breadth-first ids grow
     # with depth, so a reverse sweep sees children first).
     size = internal.astype(np.int64)
@@ -251,7 +254,39 @@ def _flatten(nodes: dict, leaf_size: int):
         ok = ~is_int[:, None] & (slot < nodes["count"][kid][:, None])
         rows[dfs[ids], c] = np.where(ok, leaf_row, -1)
     depth[dfs[ids]] = nodes["depth"][ids]
-    return children, rows, depth
+    node = np.empty(n_int, dtype=np.int64)
+    node[dfs[ids]] = ids
+    return children, rows, depth, node
+
+
+def _host_bounds(coords: np.ndarray, nodes: dict, node: np.ndarray) -> np.ndarray:
+    """``(I, 12)`` child boxes of the depth-first internal nodes ``node`` (ids in
+    ``nodes``), from triangle coordinates ``(F, 9)`` in leaf order.
+
+    The same boxes as :func:`_refit_bounds`, computed once per node instead of once per
+    level: leaf boxes by one segmented reduction over the leaves' ranges, internal boxes
+    bottom-up from their children.
+    """
+    pts = coords.reshape(-1, 3, 3)
+    tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
+    left, right = nodes["left"], nodes["right"]
+    n = left.size
+    box_lo = np.empty((n, 3), coords.dtype)
+    box_hi = np.empty((n, 3), coords.dtype)
+    leaves = np.flatnonzero(left < 0)
+    leaves = leaves[np.argsort(nodes["start"][leaves], kind="stable")]
+    box_lo[leaves] = np.minimum.reduceat(tri_lo, nodes["start"][leaves], axis=0)
+    box_hi[leaves] = np.maximum.reduceat(tri_hi, nodes["start"][leaves], axis=0)
+    depth = nodes["depth"]
+    internal = np.flatnonzero(left >= 0)
+    by_depth = internal[np.argsort(-depth[internal], kind="stable")]
+    cuts = np.flatnonzero(np.diff(depth[by_depth])) + 1
+    for ids in np.split(by_depth, cuts):  # deepest first
+        box_lo[ids] = np.minimum(box_lo[left[ids]], box_lo[right[ids]])
+        box_hi[ids] = np.maximum(box_hi[left[ids]], box_hi[right[ids]])
+    kids = np.stack([left[node], right[node]], axis=1)  # (I, 2)
+    lo, hi = kernels.widen_boxes(box_lo[kids], box_hi[kids], np)
+    return np.concatenate([lo, hi], axis=-1).reshape(-1, 12)
 
 
 def _refit_bounds(coords, children, leaf_rows, levels, xp=jnp):
@@ -302,36 +337,73 @@ class BVH:
     info: BuildInfo = static_field()
 
     @classmethod
-    def build(cls, mesh: Mesh, leaf_size: int = 4, bins: int = 16) -> "BVH":
-        """Build on the host (NumPy), binned SAH over ``bins`` centroid bins per axis.
+    def build(cls, mesh: Mesh, leaf_size: int = 4, bins: int = 16, *,
+              method: str = "auto") -> "BVH":
+        """Build a BVH over a mesh.
 
         Args:
-          mesh: a :class:`jaxcast.Mesh` (concrete vertices).
+          mesh: a :class:`jaxcast.Mesh`.
           leaf_size: most triangles per leaf, 1 to 16.
-          bins: SAH bins per axis, 2 to 256.
+          bins: SAH bins per axis, 2 to 256 (host builds).
+          method: which builder runs:
+
+            * ``"auto"`` (default): ``"device"`` when ``mesh.vertices`` is traced (inside
+              ``jit``, ``vmap``, ``grad``), else ``"host"``.
+            * ``"host"``: binned SAH over Morton clusters in NumPy
+              (:mod:`jaxcast.accel.bvh_host`); the fast host build.
+            * ``"sah"``: binned SAH over every triangle in NumPy; slower to build, the
+              reference the host build's tree quality is measured against.
+            * ``"device"``: a linear BVH (Morton codes, one sort, Karras's hierarchy) built
+              with JAX operations only (:mod:`jaxcast.accel.bvh_device`), so it runs inside
+              ``jit`` and ``vmap`` and on accelerators; faces must be concrete (they fix the
+              array sizes). Hits carry gradients to the vertices as through :meth:`refit`.
+              Triangles with a non-finite vertex are left out of the node boxes and are
+              never hit; the rest of the mesh is traced as usual. Built once on concrete
+              vertices, it compiles once per mesh size.
+
+        Returns:
+          the :class:`BVH`; every query, :meth:`refit` and ``vmap`` work alike whichever
+          builder made it.
         """
         if not isinstance(mesh, Mesh):
             raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
-        if isinstance(mesh.vertices, jax.core.Tracer):
-            raise ValueError("mesh.vertices must be concrete to build; inside jit, use refit")
+        if method not in ("auto", "host", "sah", "device"):
+            raise ValueError(f"method must be one of 'auto', 'host', 'sah', 'device', got {method!r}")
+        traced = isinstance(mesh.vertices, jax.core.Tracer)
+        if method == "auto":
+            method = "device" if traced else "host"
+        if traced and method != "device":
+            raise ValueError(f"mesh.vertices is traced: method={method!r} builds on the host "
+                             "and needs concrete vertices; use method='device' (or 'auto')")
         if not isinstance(leaf_size, (int, np.integer)) or not 1 <= leaf_size <= MAX_LEAF_SIZE:
             raise ValueError(f"leaf_size must be an integer in [1, {MAX_LEAF_SIZE}], got {leaf_size!r}")
         if not isinstance(bins, (int, np.integer)) or not 2 <= bins <= 256:
             raise ValueError(f"bins must be an integer in [2, 256], got {bins!r}")
         if mesh.num_faces > MAX_FACES:
             raise ValueError(f"mesh has {mesh.num_faces} faces; at most {MAX_FACES} are supported")
+        if method == "device":
+            from .bvh_device import build_device
+
+            return build_device(cls, mesh, int(leaf_size))
         t0 = time.perf_counter()
         verts = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces)
-        pts = verts[faces]  # (F, 3, 3)
-        order, nodes = _build_topology(pts.min(axis=1), pts.max(axis=1), int(leaf_size), int(bins))
-        children, leaf_rows, depth = _flatten(nodes, int(leaf_size))
+        pts = np.take(verts, faces.ravel(), axis=0).reshape(-1, 3, 3)  # (F, 3, 3)
+        tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
+        del pts
+        if method == "sah":
+            order, nodes = _build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
+        else:
+            order, nodes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
+        del tri_lo, tri_hi
+        children, leaf_rows, depth, node = _flatten(nodes, int(leaf_size))
         levels = tuple(np.flatnonzero(depth == d).astype(np.int32)
                        for d in range(int(depth.max()), -1, -1))
-        faces_sorted = faces[order].astype(np.int32)
+        faces_sorted = np.take(faces, order, axis=0).astype(np.int32)
         bvh = cls._assemble(
             np.asarray(mesh.vertices), faces_sorted, order.astype(np.int32), children, leaf_rows,
             levels, mesh.num_vertices, int(depth.max()) + 1, int(leaf_size), None,
+            nodes=nodes if node[0] >= 0 else None, node=node,
         )
         jax.block_until_ready(bvh.node_bounds)
         seconds = time.perf_counter() - t0
@@ -347,10 +419,13 @@ class BVH:
 
     @classmethod
     def _assemble(cls, vertices, faces_sorted, prim, children, leaf_rows, levels, num_vertices,
-                  stack_size, leaf_size, info):
+                  stack_size, leaf_size, info, nodes=None, node=None):
         dtype = float_dtype(vertices)
-        coords = np.asarray(vertices, dtype)[faces_sorted].reshape(-1, 9)
-        bounds = jnp.asarray(_refit_bounds(coords, children, leaf_rows, levels, xp=np))
+        coords = np.take(np.asarray(vertices, dtype), faces_sorted.ravel(), axis=0).reshape(-1, 9)
+        if nodes is not None:
+            bounds = jnp.asarray(_host_bounds(coords, nodes, node))
+        else:
+            bounds = jnp.asarray(_refit_bounds(coords, children, leaf_rows, levels, xp=np))
         coords = jnp.asarray(coords)
         children = jnp.asarray(children)
         leaf_rows = jnp.asarray(leaf_rows)
