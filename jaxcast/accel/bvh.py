@@ -458,8 +458,13 @@ class BVH:
             raise ValueError("vertices must be finite")
         triangles = self.triangles.refit(vertices, self.faces)
         # Boxes only steer traversal, which carries no gradient.
-        bounds = _refit_bounds(jax.lax.stop_gradient(triangles.coords), self.node_children,
-                               self.leaf_rows, self.levels)
+        coords = jax.lax.stop_gradient(triangles.coords)
+        if self.levels:
+            bounds = _refit_bounds(coords, self.node_children, self.leaf_rows, self.levels)
+        else:  # a device-built tree: its depth is data, not a static list of levels
+            from .bvh_device import tree_bounds
+
+            bounds = tree_bounds(coords, self.node_children, self.leaf_rows)
         return replace(self, triangles=triangles, node_bounds=bounds)
 
     def traversal_view(self) -> "BVH":
