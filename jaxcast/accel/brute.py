@@ -13,7 +13,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, check_int, check_refit_vertices, test_triangles
 
 __all__ = ["BruteForce"]
 
@@ -37,8 +37,7 @@ class BruteForce(Accelerator):
     def build(cls, mesh: Mesh, per_step: int = 8) -> "BruteForce":
         if not isinstance(mesh, Mesh):
             raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
-        if not isinstance(per_step, (int, np.integer)) or per_step < 1:
-            raise ValueError(f"per_step must be a positive integer, got {per_step!r}")
+        per_step = check_int("per_step", per_step, 1)
         t0 = time.perf_counter()
         faces = jnp.asarray(mesh.faces)
         coords = jnp.asarray(mesh.vertices, float_dtype(mesh.vertices))[faces].reshape(-1, 9)
@@ -48,8 +47,7 @@ class BruteForce(Accelerator):
 
     def refit(self, vertices: Any) -> "BruteForce":
         """The same triangles over moved vertices ``(V, 3)``; jittable, differentiable."""
-        if tuple(vertices.shape) != (self.num_vertices, 3):
-            raise ValueError(f"vertices must have shape ({self.num_vertices}, 3), got {tuple(vertices.shape)}")
+        vertices = check_refit_vertices(vertices, self.num_vertices)
         return replace(self, triangles=self.triangles.refit(vertices, self.faces))
 
     @property

@@ -61,7 +61,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, gather_rows, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, check_int, gather_rows, test_triangles
 from .stack import NO_NODE, read_slot, write_slot
 
 __all__ = ["BSP", "painter_order", "SPLITTERS"]
@@ -375,12 +375,10 @@ class BSP(Accelerator):
             raise ValueError(f"splitter must be one of {SPLITTERS}, got {splitter!r}")
         if not isinstance(tolerance, (int, float, np.floating)) or not 0 < float(tolerance) <= 1e-2:
             raise ValueError(f"tolerance must be a number in (0, 0.01], got {tolerance!r}")
-        if not isinstance(candidates, (int, np.integer)) or isinstance(candidates, bool) or candidates < 1:
-            raise ValueError(f"candidates must be a positive integer, got {candidates!r}")
+        candidates = check_int("candidates", candidates, 1)
         if not isinstance(split_weight, (int, float, np.floating)) or not 0 <= float(split_weight) < np.inf:
             raise ValueError(f"split_weight must be a finite number >= 0, got {split_weight!r}")
-        if not isinstance(seed, (int, np.integer)):
-            raise ValueError(f"seed must be an integer, got {seed!r}")
+        seed = check_int("seed", seed, 0)
         dtype = float_dtype(polygons.vertices if isinstance(polygons, Mesh) else polygons)
         t0 = time.perf_counter()
         polys = _validate_polygons(polygons)
