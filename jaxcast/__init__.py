@@ -13,13 +13,13 @@ from .accel import BSP, BVH, painter_order, BruteForce, Grid, Octree
 from .geometry import Mesh, load
 from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containment, contains,
                     count_hits)
-from .rays import Camera, Rays
+from .rays import Camera, Rays, unchecked_rays
 from .relative import Frame
 from .spawn import spawn
 from .renderer import Material, PointLight, Scene, render
 
 __version__ = "0.1.0"
 
-__all__ = ["Mesh", "load", "Rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
+__all__ = ["Mesh", "load", "Rays", "unchecked_rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
            "PointLight", "render", "__version__"]
