@@ -19,7 +19,7 @@ import numpy as np
 
 from ._pytree import pytree_dataclass
 
-__all__ = ["Mesh", "load", "TriangleTable", "float_dtype", "default_scene_path"]
+__all__ = ["Mesh", "load", "TriangleTable", "float_dtype", "default_scene_path", "as_one_mesh"]
 
 
 def float_dtype(*arrays: Any) -> np.dtype:
@@ -47,31 +47,58 @@ class Mesh:
       vertices: ``(V, 3)`` float positions.
       faces: ``(F, 3)`` int32 vertex indices; face ``f`` is ``(v0, v1, v2)``. A hit's
         barycentrics ``u, v`` weight ``v1`` and ``v2``.
+      vertex_normals: ``(V, 3)`` per-vertex normals for smooth (shading) normals, or
+        ``None``. Any non-zero length; :func:`jaxcast.shading_normals` interpolates
+        them with the hit's barycentrics and normalizes.
 
-    ``Mesh(vertices, faces)`` validates concrete input and raises ``ValueError`` naming
-    the offending argument: wrong shapes, no faces, non-finite vertices, face indices out
-    of range. Vertices may be traced (inside ``jit``, only shapes are checked then);
-    faces must be concrete, since builds read the topology on the host.
+    ``Mesh(vertices, faces, vertex_normals=None)`` validates concrete input and raises
+    ``ValueError`` naming the offending argument: wrong shapes, no faces, non-finite
+    vertices or normals, face indices out of range. Vertices may be traced (inside
+    ``jit``, only shapes are checked then); faces must be concrete, since builds read the
+    topology on the host.
     """
 
     vertices: jax.Array
     faces: jax.Array
+    vertex_normals: Any = None
 
-    def __init__(self, vertices: Any, faces: Any):
+    def __init__(self, vertices: Any, faces: Any, vertex_normals: Any = None):
         faces = _validate_faces(faces)
         vertices = _validate_vertices(vertices, faces)
+        if vertex_normals is not None:
+            vertex_normals = _validate_normals(vertex_normals, vertices)
         object.__setattr__(self, "vertices", vertices)
         object.__setattr__(self, "faces", faces)
+        object.__setattr__(self, "vertex_normals", vertex_normals)
 
     @classmethod
-    def from_trimesh(cls, tm: Any) -> "Mesh":
-        """Wrap a ``trimesh.Trimesh`` (vertices and faces are copied)."""
+    def from_trimesh(cls, tm: Any, vertex_normals: bool | None = None) -> "Mesh":
+        """Wrap a ``trimesh.Trimesh`` (vertices, faces and normals are copied).
+
+        ``vertex_normals``: ``None`` (default) keeps the vertex normals the mesh carries
+        (those read from its file, e.g. OBJ ``vn`` lines, or set by hand); ``True`` also
+        takes the ones trimesh computes from the faces when it carries none (smooth
+        shading of any mesh); ``False`` keeps none.
+        """
         if not hasattr(tm, "vertices") or not hasattr(tm, "faces"):
             raise ValueError(
                 f"tm must be a trimesh.Trimesh, got {type(tm).__name__}; "
                 "for a trimesh.Scene use scene.to_mesh() (or scene.dump(concatenate=True))"
             )
-        return cls(np.asarray(tm.vertices), np.asarray(tm.faces))
+        if vertex_normals not in (None, True, False):
+            raise ValueError(f"vertex_normals must be None, True or False, got {vertex_normals!r}")
+        normals = None
+        carried = "vertex_normals" in getattr(getattr(tm, "_cache", None), "cache", {})
+        if vertex_normals or (vertex_normals is None and carried):
+            normals = np.asarray(tm.vertex_normals)
+        return cls(np.asarray(tm.vertices), np.asarray(tm.faces), normals)
+
+    @classmethod
+    def concatenate(cls, meshes: Any) -> "Mesh":
+        """One mesh of all ``meshes`` (a list of :class:`Mesh`): vertices in list order,
+        faces of mesh ``i`` after those of meshes ``0..i-1`` (indices shifted). Vertex
+        normals are kept when every mesh has them. See :func:`as_one_mesh`."""
+        return as_one_mesh(meshes, "meshes")[0]
 
     @property
     def num_faces(self) -> int:
@@ -106,6 +133,64 @@ def _validate_faces(faces: Any) -> np.ndarray:
     return faces.astype(np.int32)
 
 
+def _validate_normals(normals: Any, vertices: jax.Array) -> jax.Array:
+    if not hasattr(normals, "shape"):
+        normals = np.asarray(normals)
+    if tuple(normals.shape) != tuple(vertices.shape):
+        raise ValueError(f"vertex_normals must have shape {tuple(vertices.shape)} like vertices, "
+                         f"got {tuple(normals.shape)}")
+    if is_concrete(normals):
+        n = np.asarray(normals)
+        if not np.issubdtype(n.dtype, np.number) or not np.all(np.isfinite(n)):
+            raise ValueError("vertex_normals must be finite numbers")
+        return jnp.asarray(n, vertices.dtype)
+    return jnp.asarray(normals).astype(vertices.dtype)
+
+
+def as_one_mesh(meshes: Any, name: str = "mesh") -> tuple["Mesh", np.ndarray]:
+    """A :class:`Mesh` or a list of them as one mesh, and where each one's faces start.
+
+    Args:
+      meshes: a :class:`Mesh`, or a non-empty list or tuple of them.
+      name: the argument's name, for error messages.
+
+    Returns:
+      ``(mesh, geom_offsets)``: the concatenation (vertices in list order; the faces of
+      mesh ``i`` follow those of meshes ``0..i-1``, their indices shifted by the vertex
+      counts before them; vertex normals kept when every mesh has them) and the
+      ``(G+1,)`` int32 face offsets: mesh ``i`` owns faces ``[geom_offsets[i],
+      geom_offsets[i+1])``. A single mesh is returned as is, with ``[0, F]``.
+
+    ``ValueError`` naming ``name`` (and the bad index) for an empty list or an entry
+    that is not a :class:`Mesh`.
+    """
+    if isinstance(meshes, Mesh):
+        return meshes, np.array([0, meshes.num_faces], np.int32)
+    if not isinstance(meshes, (list, tuple)):
+        raise ValueError(f"{name} must be a jaxcast.Mesh or a list of them, got {type(meshes).__name__}")
+    if not meshes:
+        raise ValueError(f"{name} must hold at least one jaxcast.Mesh, got an empty list")
+    for i, m in enumerate(meshes):
+        if not isinstance(m, Mesh):
+            raise ValueError(f"{name}[{i}] must be a jaxcast.Mesh, got {type(m).__name__}")
+    face_counts = [m.num_faces for m in meshes]
+    offsets = np.concatenate([[0], np.cumsum(face_counts)])
+    if offsets[-1] >= 2**31:
+        raise ValueError(f"{name} hold {offsets[-1]} faces together; at most 2^31 - 1 fit")
+    if len(meshes) == 1:
+        return meshes[0], offsets.astype(np.int32)
+    if any(isinstance(m.vertices, jax.core.Tracer) for m in meshes):
+        raise ValueError(f"{name} must have concrete vertices to build; inside jit, use refit")
+    vertex_starts = np.cumsum([0] + [m.num_vertices for m in meshes])[:-1]
+    dtype = np.result_type(*[m.vertices.dtype for m in meshes])
+    vertices = np.concatenate([np.asarray(m.vertices, dtype) for m in meshes])
+    faces = np.concatenate([np.asarray(m.faces, np.int64) + s for m, s in zip(meshes, vertex_starts)])
+    normals = None
+    if all(m.vertex_normals is not None for m in meshes):
+        normals = np.concatenate([np.asarray(m.vertex_normals, dtype) for m in meshes])
+    return Mesh(vertices, faces, normals), offsets.astype(np.int32)
+
+
 def _validate_vertices(vertices: Any, faces: np.ndarray) -> jax.Array:
     if not hasattr(vertices, "shape"):
         vertices = np.asarray(vertices)
@@ -131,11 +216,12 @@ def _validate_vertices(vertices: Any, faces: np.ndarray) -> jax.Array:
     return jnp.asarray(vertices).astype(dtype)
 
 
-def load(path: str | os.PathLike, **kwargs: Any) -> Mesh:
+def load(path: str | os.PathLike, vertex_normals: bool | None = None, **kwargs: Any) -> Mesh:
     """Load a triangle mesh through trimesh (any format it reads; ``.gz`` is unpacked).
 
-    Scenes with several meshes are concatenated. Extra keyword arguments go to
-    ``trimesh.load``.
+    Scenes with several meshes are concatenated. ``vertex_normals`` as in
+    :meth:`Mesh.from_trimesh` (default: those the file holds). Extra keyword arguments
+    go to ``trimesh.load``.
     """
     import trimesh
 
@@ -155,7 +241,7 @@ def load(path: str | os.PathLike, **kwargs: Any) -> Mesh:
         loaded = loaded.to_mesh()
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ValueError(f"path holds no triangles: {path!r}")
-    return Mesh.from_trimesh(loaded)
+    return Mesh.from_trimesh(loaded, vertex_normals=vertex_normals)
 
 
 def default_scene_path() -> str:
@@ -170,19 +256,47 @@ class TriangleTable:
     Attributes:
       coords: ``(F, 9)`` rows ``v0x v0y v0z v1x v1y v1z v2x v2y v2z``. One row is one
         contiguous 36- or 72-byte gather in the hot loop.
-      prim: ``(F,)`` int32 index of each row's face in the input mesh.
+      prim: ``(F,)`` int32 index of each row's face in the input mesh (for a list of
+        meshes, in their concatenation: see :func:`as_one_mesh`). Padding rows hold -1
+        and are never referenced.
+      geom_offsets: ``(G+1,)`` int32: mesh ``g`` of the list the structure was built
+        from owns faces ``[geom_offsets[g], geom_offsets[g+1])``; ``None`` for a
+        structure over one mesh that did not record it (``geom`` is then 0).
     """
 
     coords: jax.Array
     prim: jax.Array
+    geom_offsets: Any = None
 
     @property
     def size(self) -> int:
         return int(self.coords.shape[0])
+
+    def split_prim(self, prim: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(geom, local)`` of face indices ``prim`` into the concatenation: which mesh
+        of the list, and the face index within it; ``(-1, -1)`` where ``prim < 0``."""
+        prim = jnp.asarray(prim)
+        miss = prim < 0
+        if self.geom_offsets is None:
+            return jnp.where(miss, -1, 0).astype(jnp.int32), jnp.where(miss, -1, prim)
+        offsets = self.geom_offsets
+        geom = jnp.searchsorted(offsets, prim, side="right").astype(jnp.int32) - 1
+        geom = jnp.clip(geom, 0, offsets.shape[0] - 2)
+        local = prim - offsets[geom]
+        return jnp.where(miss, -1, geom), jnp.where(miss, -1, local)
+
+    def global_prim(self, geom: jax.Array, prim: jax.Array) -> jax.Array:
+        """Face index into the concatenation of mesh ``geom``'s face ``prim`` (the
+        inverse of :meth:`split_prim`); -1 where ``prim < 0``."""
+        prim = jnp.asarray(prim)
+        if self.geom_offsets is None:
+            return prim
+        safe = jnp.clip(jnp.asarray(geom), 0, self.geom_offsets.shape[0] - 2)
+        return jnp.where(prim < 0, -1, self.geom_offsets[safe] + prim)
 
     def refit(self, vertices: Any, faces: Any) -> "TriangleTable":
         """The same rows over moved ``vertices`` ``(V, 3)``, row ``i`` being triangle
         ``faces[i]``; jittable and differentiable in ``vertices``."""
         dtype = float_dtype(vertices, self.coords)
         coords = jnp.asarray(vertices, dtype)[faces].reshape(-1, 9)
-        return TriangleTable(coords=coords, prim=self.prim)
+        return TriangleTable(coords=coords, prim=self.prim, geom_offsets=self.geom_offsets)

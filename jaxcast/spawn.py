@@ -33,9 +33,11 @@ Gems, 2019):
 The new rays have ``tmin = 0`` and ``tmax`` as given; their directions are
 ``directions`` unchanged (not normalized).
 
-Which triangle: ``hits.prim`` is the *input face index*; accelerators keep triangles
-in their own row order (:class:`~jaxcast.geometry.TriangleTable`), so the row is found
-by binary search of ``hits.prim`` in ``accel.triangles.prim`` (sorted once per call; a
+Which triangle: ``hits.prim`` is the *input face index* (within mesh ``hits.geom``:
+:meth:`~jaxcast.geometry.TriangleTable.global_prim` turns the pair into the index in
+the meshes' concatenation); accelerators keep triangles in their own row order
+(:class:`~jaxcast.geometry.TriangleTable`), so the row is found by binary search of
+that index in ``accel.triangles.prim`` (sorted once per call; a
 permutation for BVH, BruteForce, Grid and Octree). A :class:`~jaxcast.BSP` splits
 triangles into fragments that share ``prim`` and whose ``u, v`` refer to the fragment,
 which ``prim`` does not identify: there the point is ``o + t d`` (step 1 of the
@@ -78,7 +80,7 @@ def _check(rays: Any, hits: Any, directions: Any, accel: Any, tmax: Any):
     if not isinstance(hits, Hits):
         raise ValueError(f"hits must be a jaxcast.Hits (from closest_hit), got {type(hits).__name__}")
     n = rays.count
-    for name in ("t", "prim", "u", "v"):
+    for name in ("t", "prim", "u", "v", "geom"):
         shape = tuple(getattr(hits, name).shape)
         if shape != (n,):
             raise ValueError(
@@ -171,7 +173,8 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
         push = w_sg
     else:
         coords = jax.lax.stop_gradient(accel.triangles.coords)
-        row, found = _rows_of(accel.triangles.prim, jnp.where(hit, hits.prim, 0))
+        face = accel.triangles.global_prim(hits.geom, hits.prim)
+        row, found = _rows_of(accel.triangles.prim, jnp.where(hit, face, 0))
         hit = hit & found
         tri = accel.triangles.coords.astype(dtype)[jnp.where(hit, row, 0)]
         v0, v1, v2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]

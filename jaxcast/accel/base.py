@@ -11,16 +11,18 @@ lane keeps, and how far it still needs to look.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
 
 from .. import kernels
-from ..geometry import TriangleTable
+from .._pytree import replace
+from ..geometry import TriangleTable, as_one_mesh
 
 __all__ = ["Accelerator", "is_accelerator", "Accumulator", "BuildInfo", "test_triangles",
-           "triangle_distance", "gather_rows", "select_lanes", "array_bytes"]
+           "triangle_distance", "gather_rows", "select_lanes", "array_bytes", "accepts_meshes"]
 
 
 def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -55,7 +57,8 @@ class Accelerator:
 
     * ``triangles``: a :class:`~jaxcast.geometry.TriangleTable`, the triangles in the
       structure's own row order with their input face indices.
-    * ``build(mesh, ...)`` (classmethod): build on the host from a :class:`~jaxcast.Mesh`.
+    * ``build(mesh, ...)`` (classmethod): build on the host from a :class:`~jaxcast.Mesh`
+      or a list of them (decorated with :func:`accepts_meshes`).
     * ``traversal_init(lanes) -> state``: per-lane traversal state (a pytree of
       ``(P, ...)`` arrays) for the rays of ``lanes``.
     * ``traversal_step(state, lanes, acc, acc_state, kernel) -> (state, acc_state)``:
@@ -165,3 +168,29 @@ def array_bytes(tree: Any) -> int:
     """Bytes held by the arrays of a pytree."""
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree)
                    if hasattr(x, "dtype")))
+
+
+def accepts_meshes(build):
+    """Let an accelerator's ``build(cls, mesh, ...)`` take a list of meshes as well.
+
+    Put it under ``@classmethod``. The list is concatenated by
+    :func:`jaxcast.geometry.as_one_mesh` (``ValueError`` naming ``mesh`` and the bad
+    index for an entry that is not a :class:`~jaxcast.Mesh`), ``build`` runs unchanged
+    over the concatenation, and the face offsets of the meshes are recorded in
+    ``triangles.geom_offsets``, from which the queries report ``Hits.geom`` and the face
+    index within that mesh. ``refit`` then takes the concatenated vertices ``(V, 3)``
+    (``jnp.concatenate`` of the meshes' vertices, in list order).
+    """
+
+    @functools.wraps(build)
+    def build_from_meshes(cls, mesh, *args, **kwargs):
+        one, offsets = as_one_mesh(mesh, "mesh")
+        accel = build(cls, one, *args, **kwargs)
+        table = replace(accel.triangles, geom_offsets=jnp.asarray(offsets, jnp.int32))
+        return replace(accel, triangles=table)
+
+    build_from_meshes.__doc__ = (build.__doc__ or "").rstrip() + (
+        "\n\n        ``mesh`` may also be a list of meshes: hits then report ``geom``, the"
+        "\n        mesh's index in the list, and ``prim``, the face index within it"
+        "\n        (see :func:`jaxcast.accel.base.accepts_meshes`).\n")
+    return build_from_meshes

@@ -14,6 +14,7 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import Accelerator, BuildInfo, array_bytes, test_triangles
+from .base import accepts_meshes
 
 __all__ = ["BruteForce"]
 
@@ -34,6 +35,7 @@ class BruteForce(Accelerator):
     info: BuildInfo = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, per_step: int = 8) -> "BruteForce":
         if not isinstance(mesh, Mesh):
             raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")

@@ -36,6 +36,7 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import Accelerator, BuildInfo, array_bytes, gather_rows, triangle_distance
+from .base import accepts_meshes
 
 __all__ = ["BVH"]
 
@@ -302,6 +303,7 @@ class BVH(Accelerator):
     info: BuildInfo = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, leaf_size: int = 4, bins: int = 16) -> "BVH":
         """Build on the host (NumPy), binned SAH over ``bins`` centroid bins per axis.
 
@@ -399,7 +401,7 @@ class BVH(Accelerator):
             filler = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, x.dtype)
             return jnp.concatenate([x, filler])
 
-        triangles = TriangleTable(coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
+        triangles = replace(self.triangles, coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
         return replace(self, triangles=triangles, node_bounds=pad(self.node_bounds, jnp.nan),
                        node_children=pad(self.node_children, 0), faces=None, leaf_rows=None,
                        levels=(), num_vertices=0, stack_size=-(-self.stack_size // 8) * 8)

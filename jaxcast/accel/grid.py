@@ -49,6 +49,7 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import Accelerator, BuildInfo, array_bytes, gather_rows, select_lanes, test_triangles
+from .base import accepts_meshes
 
 __all__ = ["Grid", "default_resolution"]
 
@@ -238,6 +239,7 @@ class Grid(Accelerator):
     info: BuildInfo = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, resolution: Any = None, *, overlap: str = "triangle",
               cells_per_step: int = 2) -> "Grid":
         """Build on the host (NumPy, vectorized over (cell, triangle) pairs).

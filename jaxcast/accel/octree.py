@@ -44,6 +44,7 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import Accelerator, BuildInfo, array_bytes, gather_rows, test_triangles
+from .base import accepts_meshes
 from .grid import (check_mesh, check_overlap, check_refit_vertices, is_int, listing_margin,
                    scene_box, triangle_box_overlap)
 
@@ -165,6 +166,7 @@ class Octree(Accelerator):
     info: BuildInfo = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, max_depth: int | None = None, leaf_size: int = 8, *,
               overlap: str = "triangle") -> "Octree":
         """Build on the host (NumPy, one level at a time, vectorized over pairs).

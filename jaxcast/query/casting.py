@@ -47,8 +47,8 @@ def _hits_of_rows(accel, rays, t_found, row, prim_of_row=None) -> Hits:
     directions = jnp.repeat(rays.directions.astype(dtype), k, axis=0)
     t, u, v = smooth_hit(coords, origins, directions, hit.reshape(-1), t_found.reshape(-1))
     prim = accel.triangles.prim[safe].reshape(shape) if prim_of_row is None else prim_of_row
-    return Hits(t=t.reshape(shape), prim=jnp.where(hit, prim, -1), u=u.reshape(shape),
-                v=v.reshape(shape))
+    geom, prim = accel.triangles.split_prim(jnp.where(hit, prim, -1))
+    return Hits(t=t.reshape(shape), prim=prim, u=u.reshape(shape), v=v.reshape(shape), geom=geom)
 
 
 @functools.partial(jax.jit, static_argnames=("kernel", "pool_size"))
@@ -77,7 +77,8 @@ _all_hits = jax.jit(_all_hits_impl, static_argnames=("max_hits", "kernel", "pool
 
 def _empty_hits(dtype, shape: tuple) -> Hits:
     return Hits(t=jnp.full(shape, jnp.inf, dtype), prim=jnp.full(shape, -1, jnp.int32),
-                u=jnp.zeros(shape, dtype), v=jnp.zeros(shape, dtype))
+                u=jnp.zeros(shape, dtype), v=jnp.zeros(shape, dtype),
+                geom=jnp.full(shape, -1, jnp.int32))
 
 
 def closest_hit(accel: Any, rays: Any, kernel: str = "watertight", *,

@@ -21,15 +21,19 @@ class Hits(NamedTuple):
     Attributes:
       t: ``(N,)`` distance along the ray in units of its direction's length; ``inf``
         for a miss.
-      prim: ``(N,)`` int32 face index in the input mesh; ``-1`` for a miss.
+      prim: ``(N,)`` int32 face index in the input mesh (for a structure built from a
+        list of meshes: within mesh ``geom``); ``-1`` for a miss.
       u, v: ``(N,)`` barycentrics of the hit, point ``= (1-u-v) v0 + u v1 + v v2``;
         0 for a miss.
+      geom: ``(N,)`` int32 index of the hit mesh in the list the structure was built
+        from (0 for a single mesh); ``-1`` for a miss.
     """
 
     t: jax.Array
     prim: jax.Array
     u: jax.Array
     v: jax.Array
+    geom: jax.Array
 
     @property
     def hit(self) -> jax.Array:

@@ -175,7 +175,7 @@ def _safe_normalize(v: jax.Array) -> jax.Array:
 @jax.jit
 def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
     hit = hits.prim >= 0
-    face = jnp.where(hit, hits.prim, 0)
+    face = jnp.where(hit, scene.bvh.triangles.global_prim(hits.geom, hits.prim), 0)
     coords = scene.bvh.triangles.coords[scene.face_row[face]]
     dtype = jnp.result_type(coords.dtype, rays.origins.dtype)
     coords = coords.astype(dtype)
@@ -185,7 +185,7 @@ def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
     n = jnp.where(jnp.sum(n * d, axis=-1, keepdims=True) > 0, -n, n)  # two-sided
     t = jnp.where(hit, hits.t, 0).astype(dtype)  # no inf * 0 in values or gradients
     point = rays.origins.astype(dtype) + t[:, None] * d
-    material = scene.face_material[face]
+    material = jnp.where(hit, hits.geom, 0)
     albedo = jnp.stack([m.albedo for m in scene.materials]).astype(dtype)[material]
     mirror = jnp.stack([m.mirror for m in scene.materials]).astype(dtype)[material]
     zero = jnp.zeros_like(mirror)

@@ -7,9 +7,10 @@ Its *static structure* decides which passes the compiled program contains: how m
 lights, which of them cast shadows, whether ambient occlusion is on and with how many
 samples, whether any material was built with ``mirror > 0``, the bounce depth.
 
-Several meshes are traced together through **one BVH over all of them**: their
-vertices and faces are concatenated (mesh ``i``'s faces keep their order, after those
-of meshes ``0..i-1``) and ``face_material[f]`` names the material of face ``f``. One
+Several meshes are traced together through **one BVH over all of them**
+(``jc.BVH.build(meshes)``: their vertices and faces are concatenated, mesh ``i``'s faces
+keep their order after those of meshes ``0..i-1``); a hit's ``geom`` is the index of
+its mesh, and so of its material. One
 tree gives one traversal per ray whatever the number of meshes (instance transforms
 would need a traversal per instance, or a two-level tree); the price is that moving
 one mesh means refitting the shared tree (:meth:`Scene.refit`, cheap and jittable).
@@ -188,15 +189,15 @@ class Scene:
     the meshes, bad lights or materials, a bad number of AO samples and bad
     ``max_bounces`` / ``ao_distance``.
 
-    Attributes (pytree leaves): ``bvh`` (one tree over all meshes), ``face_material``
-    ``(F,)`` int32 material id per input face, ``face_row`` ``(F,)`` int32 the face's
-    row in ``bvh.triangles``, ``materials``, ``lights``, ``background``, ``ambient``,
+    Attributes (pytree leaves): ``bvh`` (one tree over all meshes; a hit's ``geom`` is
+    its mesh, hence its material), ``face_row`` ``(F,)`` int32 the row in
+    ``bvh.triangles`` of each face of the meshes' concatenation, ``materials``,
+    ``lights``, ``background``, ``ambient``,
     ``ao_distance``. Static: ``ambient_occlusion``, ``max_bounces``, ``ao_seed``,
     ``vertex_counts`` (vertices per mesh, for :meth:`refit`).
     """
 
     bvh: BVH
-    face_material: jax.Array
     face_row: jax.Array
     materials: tuple
     lights: tuple
@@ -229,15 +230,9 @@ class Scene:
         if ambient is not None:
             ambient = _vector("ambient", ambient, None)
 
-        # One mesh, one tree: faces of mesh i index its vertices after an offset.
-        vertices = [np.asarray(m.vertices) for m in meshes]
-        offsets = np.cumsum([0] + [len(v) for v in vertices])[:-1]
-        faces = np.concatenate([np.asarray(m.faces) + o for m, o in zip(meshes, offsets)])
-        dtype = np.result_type(*[v.dtype for v in vertices])
-        combined = Mesh(np.concatenate(vertices).astype(dtype), faces)
-        bvh = BVH.build(combined, leaf_size=leaf_size)
-        face_material = np.repeat(np.arange(len(meshes), dtype=np.int32),
-                                  [m.num_faces for m in meshes])
+        # One tree over all meshes; hits report which mesh (= which material).
+        combined = Mesh.concatenate(meshes)
+        bvh = BVH.build(meshes, leaf_size=leaf_size)
         face_row = np.empty(combined.num_faces, np.int32)
         face_row[np.asarray(bvh.triangles.prim)] = np.arange(combined.num_faces, dtype=np.int32)
 
@@ -250,10 +245,10 @@ class Scene:
             raise ValueError(f"ao_distance must be > 0, got {float(ao_distance)!r}")
 
         for k, v in dict(
-            bvh=bvh, face_material=jnp.asarray(face_material), face_row=jnp.asarray(face_row),
+            bvh=bvh, face_row=jnp.asarray(face_row),
             materials=materials, lights=lights, background=background, ambient=ambient,
             ao_distance=ao_distance, ambient_occlusion=samples, max_bounces=int(max_bounces),
-            ao_seed=int(ao_seed), vertex_counts=tuple(len(v) for v in vertices),
+            ao_seed=int(ao_seed), vertex_counts=tuple(m.num_vertices for m in meshes),
         ).items():
             object.__setattr__(self, k, v)
 
