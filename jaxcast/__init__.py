@@ -14,6 +14,8 @@ from .geometry import Mesh, load
 from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containment, contains,
                     count_hits)
 from .rays import Camera, Rays
+from .normals import hit_normals, shading_normals
+from .sensors import Lidar, LidarScan, intensity, point_cloud, range_image, scan
 from .relative import Frame
 from .spawn import spawn
 from .renderer import Material, PointLight, Scene, render
@@ -22,4 +24,5 @@ __version__ = "0.1.0"
 
 __all__ = ["Mesh", "load", "Rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
-           "PointLight", "render", "__version__"]
+           "PointLight", "render", "hit_normals", "shading_normals", "Lidar", "LidarScan", "scan",
+           "range_image", "point_cloud", "intensity", "__version__"]

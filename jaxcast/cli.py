@@ -89,7 +89,7 @@ def _lights(args, mesh, cam):
     positions = [np.asarray(p, np.float64) for p in (args.light or [])]
     if not positions:
         eye = np.asarray(cam.eye, np.float64)
-        up = np.asarray(cam.rotation, np.float64)[:, 1]
+        up = -np.asarray(cam.rotation, np.float64)[:, 1]  # camera y points down
         right = np.asarray(cam.rotation, np.float64)[:, 0]
         span = np.linalg.norm(eye - center)
         positions = [eye + 0.6 * span * up - 0.4 * span * right]

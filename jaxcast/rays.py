@@ -11,7 +11,7 @@ import numpy as np
 from ._pytree import pytree_dataclass, replace, static_field, unchecked
 from .geometry import float_dtype, is_concrete
 
-__all__ = ["Rays", "Camera", "unchecked_rays", "as_points", "EMPTY_TMIN", "EMPTY_TMAX"]
+__all__ = ["Rays", "Camera", "unchecked_rays", "as_points", "EMPTY_TMIN", "EMPTY_TMAX", "RIGID_TOLERANCE"]
 
 # A ray with nothing to find: ``tmin > tmax`` (an empty interval) misses everything
 # without a branch. Used for padding and for rays masked off.
@@ -192,31 +192,83 @@ class Rays:
         return self.origins + t[:, None] * self.directions
 
 
-def _normalize(name: str, v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    if not np.isfinite(n) or n == 0:
-        raise ValueError(f"{name} must be a finite non-zero vector, got {v.tolist()}")
-    return v / n
+def _check_size(name: str, size: Any) -> int:
+    if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or size < 1:
+        raise ValueError(f"{name} must be a positive integer, got {size!r}")
+    return int(size)
+
+
+def _concrete_matrix(name: str, x: Any, shape: tuple) -> Any:
+    """``x`` shape-checked as ``shape``; returns its float64 values when concrete, else
+    ``None`` (traced: nothing more can be checked)."""
+    if tuple(np.shape(x)) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(np.shape(x))}")
+    if not is_concrete(x):
+        return None
+    try:
+        values = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numeric") from None
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"{name} must be finite, got {values.tolist()}")
+    return values
+
+
+def _check_intrinsics(K: Any) -> None:
+    k = _concrete_matrix("K", K, (3, 3))
+    if k is None:
+        return
+    if k[0, 0] == 0 or k[1, 1] == 0:
+        raise ValueError(f"K must have non-zero focal lengths K[0, 0] and K[1, 1], got {k.tolist()}")
+    if k[1, 0] != 0 or k[2, 0] != 0 or k[2, 1] != 0 or k[2, 2] != 1:
+        raise ValueError(f"K must be upper triangular with last row (0, 0, 1), got {k.tolist()}")
+
+
+#: Largest ``|R^T R - I|`` entry accepted for the rotation of a rigid transform.
+RIGID_TOLERANCE = 1e-4
+
+
+def _check_extrinsic(extrinsic: Any) -> None:
+    e = _concrete_matrix("extrinsic", extrinsic, (4, 4))
+    if e is None:
+        return
+    r = e[:3, :3]
+    error = float(np.abs(r.T @ r - np.eye(3)).max())
+    if not np.array_equal(e[3], [0.0, 0.0, 0.0, 1.0]) or error > RIGID_TOLERANCE or np.linalg.det(r) <= 0:
+        raise ValueError(
+            "extrinsic must be a rigid transform [[R, t], [0, 0, 0, 1]] with R a rotation "
+            f"(orthonormal, det +1; |R^T R - I| = {error:.2g}), got {e.tolist()}")
+
+
+def _unit(v: jax.Array) -> jax.Array:
+    return v / jnp.linalg.norm(v)
 
 
 @pytree_dataclass
 class Camera:
-    """A pinhole camera.
+    """A pinhole camera, in the OpenCV / Open3D convention.
 
     Attributes:
-      eye: ``(3,)`` position.
-      rotation: ``(3, 3)`` camera-to-world rotation; columns are right, up and backward
-        (the camera looks along ``-rotation[:, 2]``).
-      fov_deg: vertical field of view in degrees, in (0, 180).
+      eye: ``(3,)`` centre of projection in world coordinates.
+      rotation: ``(3, 3)`` camera-to-world rotation. Its columns are the camera's axes
+        in world coordinates: x (right in the image), y (down in the image), z (forward:
+        the viewing direction).
+      K: ``(3, 3)`` intrinsics ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+        Pixel (row ``i``, column ``j``) covers ``[j, j+1] x [i, i+1]``; its ray passes
+        through its centre ``(j + 0.5, i + 0.5)``, i.e. along ``K^-1 (j + 0.5, i + 0.5,
+        1)`` in camera coordinates (the convention of Open3D's
+        ``RaycastingScene.create_rays_pinhole``).
       width, height: image size in pixels (static: they fix array shapes).
 
-    ``eye``, ``rotation`` and ``fov_deg`` are pytree leaves, so a camera can be traced,
-    vmapped and differentiated (camera pose gradients).
+    ``eye``, ``rotation`` and ``K`` are pytree leaves, so a camera can be traced,
+    vmapped and differentiated (pose and intrinsics gradients). Build one with
+    :meth:`look_at` or :meth:`from_intrinsics` (which validate); the plain constructor
+    takes the fields as they are.
     """
 
     eye: jax.Array
     rotation: jax.Array
-    fov_deg: jax.Array
+    K: jax.Array
     width: int = static_field()
     height: int = static_field()
 
@@ -226,57 +278,125 @@ class Camera:
         eye: Any,
         target: Any,
         up: Any = (0.0, 1.0, 0.0),
-        fov_deg: float = 45.0,
+        fov_deg: Any = 45.0,
         width: int = 640,
         height: int = 480,
     ) -> "Camera":
         """A camera at ``eye`` looking at ``target`` with ``up`` pointing up in the image.
 
-        Raises ``ValueError`` naming the argument for non-finite vectors, ``eye ==
-        target``, ``up`` parallel to the view direction, ``fov_deg`` outside (0, 180) and
-        image sizes below 1.
+        ``fov_deg`` is the vertical field of view: ``fx = fy = (height / 2) /
+        tan(fov / 2)``, principal point at the image centre (square pixels).
+
+        Traceable: ``eye``, ``target``, ``up`` and ``fov_deg`` may be traced (``jit``,
+        ``vmap``, ``grad``). Concrete values are validated (``ValueError`` naming the
+        argument): non-finite vectors, ``eye == target``, ``up`` parallel to the view
+        direction, ``fov_deg`` outside (0, 180), image sizes below 1. Traced values are
+        not: there ``eye == target`` or a parallel ``up`` give NaN rays, which miss.
         """
-        for name, size in (("width", width), ("height", height)):
-            if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or size < 1:
-                raise ValueError(f"{name} must be a positive integer, got {size!r}")
-        fov = float(fov_deg)
-        if not (0.0 < fov < 180.0):
-            raise ValueError(f"fov_deg must lie in (0, 180), got {fov_deg!r}")
-        eye_np = np.asarray(eye, dtype=np.float64).reshape(-1)
-        target_np = np.asarray(target, dtype=np.float64).reshape(-1)
-        up_np = np.asarray(up, dtype=np.float64).reshape(-1)
-        for name, v in (("eye", eye_np), ("target", target_np), ("up", up_np)):
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                raise ValueError(f"{name} must be a finite 3-vector, got {v.tolist()}")
-        if np.array_equal(eye_np, target_np):
-            raise ValueError("target must differ from eye")
-        backward = _normalize("target - eye", eye_np - target_np)
-        right = np.cross(up_np, backward)
-        if np.linalg.norm(right) <= 1e-12 * max(np.linalg.norm(up_np), 1e-300):
-            raise ValueError("up must not be parallel to the view direction (target - eye)")
-        right = right / np.linalg.norm(right)
-        true_up = np.cross(backward, right)
-        rotation = np.stack([right, true_up, backward], axis=1)
-        dtype = float_dtype(np.asarray(eye))
-        return cls(eye=jnp.asarray(eye_np, dtype), rotation=jnp.asarray(rotation, dtype),
-                   fov_deg=jnp.asarray(fov, dtype), width=int(width), height=int(height))
+        width, height = _check_size("width", width), _check_size("height", height)
+        if is_concrete(fov_deg):
+            try:
+                fov = float(fov_deg)
+            except (TypeError, ValueError):
+                raise ValueError(f"fov_deg must be a number, got {fov_deg!r}") from None
+            if not (0.0 < fov < 180.0):
+                raise ValueError(f"fov_deg must lie in (0, 180), got {fov_deg!r}")
+        values = {}
+        for name, v in (("eye", eye), ("target", target), ("up", up)):
+            if tuple(np.shape(v)) != (3,):
+                raise ValueError(f"{name} must be a 3-vector, got shape {tuple(np.shape(v))}")
+            if is_concrete(v):
+                a = np.asarray(v, dtype=np.float64)
+                if not np.all(np.isfinite(a)):
+                    raise ValueError(f"{name} must be a finite 3-vector, got {a.tolist()}")
+                values[name] = a
+        if "eye" in values and "target" in values:
+            if np.array_equal(values["eye"], values["target"]):
+                raise ValueError("target must differ from eye")
+            if "up" in values:
+                back = values["eye"] - values["target"]
+                back = back / np.linalg.norm(back)
+                cross = np.cross(values["up"], back)
+                if np.linalg.norm(cross) <= 1e-12 * max(np.linalg.norm(values["up"]), 1e-300):
+                    raise ValueError("up must not be parallel to the view direction (target - eye)")
+        dtype = float_dtype(eye if hasattr(eye, "dtype") else np.asarray(eye))
+        eye = jnp.asarray(eye, dtype)
+        target = jnp.asarray(target, dtype)
+        up = jnp.asarray(up, dtype)
+        backward = _unit(eye - target)
+        right = _unit(jnp.cross(up, backward))
+        true_up = jnp.cross(backward, right)
+        rotation = jnp.stack([right, -true_up, -backward], axis=1)
+        focal = (height / 2) / jnp.tan(jnp.deg2rad(jnp.asarray(fov_deg, dtype)) / 2)
+        zero, one = jnp.zeros((), dtype), jnp.ones((), dtype)
+        K = jnp.stack([jnp.stack([focal, zero, jnp.asarray(width / 2, dtype)]),
+                       jnp.stack([zero, focal, jnp.asarray(height / 2, dtype)]),
+                       jnp.stack([zero, zero, one])])
+        return cls(eye=eye, rotation=rotation, K=K, width=width, height=height)
+
+    @classmethod
+    def from_intrinsics(cls, K: Any, extrinsic: Any, width: int, height: int) -> "Camera":
+        """A camera from a calibration, as Open3D's ``create_rays_pinhole(K, extrinsic,
+        width, height)``: the same rays (origins, and directions up to length; here unit
+        length), row-major.
+
+        Args:
+          K: ``(3, 3)`` intrinsics ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (pixels).
+          extrinsic: ``(4, 4)`` world-to-camera rigid transform ``[[R, t], [0, 0, 0,
+            1]]``; camera axes x right, y down, z forward (OpenCV / Open3D). The camera
+            sits at ``-R^T t``.
+          width, height: image size in pixels.
+
+        Differentiable with respect to ``K`` and ``extrinsic`` (both may be traced).
+        Concrete input is validated (``ValueError`` naming the argument): ``K`` not
+        3x3, non-finite, with a zero focal length or not upper triangular with last row
+        (0, 0, 1); ``extrinsic`` not 4x4, non-finite or not rigid (``R^T R = I`` within
+        :data:`RIGID_TOLERANCE`, ``det R = +1``, last row (0, 0, 0, 1)); sizes below 1.
+        """
+        width, height = _check_size("width", width), _check_size("height", height)
+        _check_intrinsics(K)
+        _check_extrinsic(extrinsic)
+        dtype = float_dtype(*(x if hasattr(x, "dtype") else np.asarray(x) for x in (K, extrinsic)))
+        K = jnp.asarray(K, dtype)
+        extrinsic = jnp.asarray(extrinsic, dtype)
+        r, t = extrinsic[:3, :3], extrinsic[:3, 3]
+        return cls(eye=-(r.T @ t), rotation=r.T, K=K, width=width, height=height)
+
+    @property
+    def extrinsic(self) -> jax.Array:
+        """``(4, 4)`` world-to-camera transform (the inverse of the camera pose)."""
+        r = self.rotation.T
+        top = jnp.concatenate([r, -(r @ self.eye)[:, None]], axis=1)
+        return jnp.concatenate([top, jnp.asarray([[0, 0, 0, 1]], top.dtype)])
+
+    @property
+    def fov_deg(self) -> jax.Array:
+        """Vertical field of view in degrees, ``2 atan((height / 2) / fy)`` (for a
+        principal point at the image centre)."""
+        return jnp.rad2deg(2 * jnp.arctan((self.height / 2) / jnp.abs(self.K[1, 1])))
+
+    def pixel_grid(self, dtype: Any = None) -> tuple[jax.Array, jax.Array]:
+        """Camera-space ``x`` ``(H, W)`` and ``y`` ``(H,)`` of the pixel centres' rays
+        on the plane ``z = 1`` (``y`` grows downwards, row 0 is the top of the image)."""
+        dtype = dtype or self.eye.dtype
+        k = self.K.astype(dtype)
+        u = jnp.arange(self.width, dtype=dtype) + 0.5
+        v = jnp.arange(self.height, dtype=dtype) + 0.5
+        y = (v - k[1, 2]) / k[1, 1]
+        x = (u[None, :] - k[0, 2] - k[0, 1] * y[:, None]) / k[0, 0]
+        return x, y
 
     def rays(self) -> Rays:
         """One unit-length ray per pixel centre, row-major (row 0 is the top of the image).
 
         ``t`` of a hit is then the distance from the eye.
         """
-        dtype = self.eye.dtype
-        tan_half = jnp.tan(jnp.deg2rad(self.fov_deg) / 2)
-        aspect = self.width / self.height
-        px = (jnp.arange(self.width, dtype=dtype) + 0.5) / self.width * 2 - 1
-        py = 1 - (jnp.arange(self.height, dtype=dtype) + 0.5) / self.height * 2
-        x = jnp.broadcast_to(px[None, :] * tan_half * aspect, (self.height, self.width))
-        y = jnp.broadcast_to(py[:, None] * tan_half, (self.height, self.width))
-        local = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1).reshape(-1, 3)
-        directions = local @ self.rotation.T
+        x, y = self.pixel_grid()
+        y = jnp.broadcast_to(y[:, None], x.shape)
+        local = jnp.stack([x, y, jnp.ones_like(x)], axis=-1).reshape(-1, 3)
+        directions = local @ self.rotation.astype(x.dtype).T
         directions = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
-        origins = jnp.broadcast_to(self.eye, directions.shape)
+        origins = jnp.broadcast_to(self.eye.astype(x.dtype), directions.shape)
         return unchecked_rays(origins, directions)
 
 

@@ -251,7 +251,7 @@ def test_gradients_match_finite_differences():
                 lights=[jc.PointLight(p["light"], p["intensity"], shadows=True)],
                 materials=[jc.Material(np.asarray(GROUND_ALBEDO), mirror=p["mirror"]),
                            jc.Material(p["albedo"]), scene.materials[2]])
-            c = jc.Camera(eye=p["eye"], rotation=cam.rotation, fov_deg=cam.fov_deg, width=cam.width, height=cam.height)
+            c = jc.Camera(eye=p["eye"], rotation=cam.rotation, K=cam.K, width=cam.width, height=cam.height)
             return jnp.sum(weights * jc.render(s, c).image)
 
         # One compiled program each for the loss and its gradient (fewer compiles than

@@ -40,7 +40,7 @@ are shaded as diffuse. Scenes without mirror materials make no host decision at 
 ``jax.jit(render)`` and ``jax.make_jaxpr`` trace them end to end.
 
 **Gradients** flow to light positions and intensities, albedo, mirror weights,
-background, ambient, camera pose (``cam.eye``, ``cam.rotation``, ``cam.fov_deg``) and
+background, ambient, camera pose and intrinsics (``cam.eye``, ``cam.rotation``, ``cam.K``) and
 vertices (:meth:`Scene.refit`), through the smooth hit attributes of
 :func:`jaxcast.closest_hit` and of the reflected rays (:func:`jaxcast.spawn` keeps the
 hit point's gradient). Not differentiated: which triangle a ray hits (silhouettes,
@@ -402,8 +402,9 @@ def render(scene: Scene, cam: Camera, *, profile: bool = False,
 
     Jittable (``jax.jit(lambda s, c: jc.render(s, c).image)``) and differentiable; see
     the module docstring for what the gradient ignores. Bad input raises ``ValueError``
-    naming the argument (zero-size images and ``fov_deg`` outside (0, 180) are rejected
-    by :meth:`jaxcast.Camera.look_at`; ``render`` re-checks a camera built otherwise).
+    naming the argument (zero-size images, ``fov_deg`` outside (0, 180) and bad
+    intrinsics are rejected by :meth:`jaxcast.Camera.look_at` and
+    :meth:`jaxcast.Camera.from_intrinsics`; ``render`` re-checks a camera built otherwise).
     """
     _check_scene(scene)
     if not isinstance(cam, Camera):
@@ -412,9 +413,10 @@ def render(scene: Scene, cam: Camera, *, profile: bool = False,
         size = getattr(cam, name)
         if not isinstance(size, (int, np.integer)) or size < 1:
             raise ValueError(f"cam.{name} must be a positive integer, got {size!r}")
-    fov = _concrete(cam.fov_deg)
-    if fov is not None and not (0 < float(fov) < 180):
-        raise ValueError(f"cam.fov_deg must lie in (0, 180), got {float(fov)!r}")
+    k = _concrete(cam.K)
+    if k is not None and (k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] == 0
+                          or k[1, 1] == 0):
+        raise ValueError(f"cam.K must be a finite 3x3 matrix with non-zero focal lengths, got {k.tolist()}")
     h, w = cam.height, cam.width
     color, depth, normal, albedo, stats = render_rays(
         scene, cam.rays(), profile=profile, mirror_capacity=mirror_capacity)

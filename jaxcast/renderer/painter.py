@@ -23,16 +23,6 @@ from ..rays import Camera
 __all__ = ["render_painter", "rasterize_in_order"]
 
 
-def _pixel_grid(camera: Camera, dtype):
-    """Camera-space ``x`` ``(W,)`` and ``y`` ``(H,)`` of the pixel centres on the plane
-    ``z = -1``, as in :meth:`Camera.rays` (row 0 is the top)."""
-    tan_half = jnp.tan(jnp.deg2rad(camera.fov_deg.astype(dtype)) / 2)
-    aspect = camera.width / camera.height
-    px = (jnp.arange(camera.width, dtype=dtype) + 0.5) / camera.width * 2 - 1
-    py = 1 - (jnp.arange(camera.height, dtype=dtype) + 0.5) / camera.height * 2
-    return px * tan_half * aspect, py * tan_half
-
-
 def rasterize_in_order(triangles: jax.Array, labels: jax.Array, order: jax.Array,
                        camera: Camera) -> jax.Array:
     """Draw ``triangles[order[i]]`` for i = 0, 1, ... with later ones covering earlier
@@ -53,14 +43,14 @@ def rasterize_in_order(triangles: jax.Array, labels: jax.Array, order: jax.Array
     edges = jnp.stack([jnp.cross(b, c), jnp.cross(c, a), jnp.cross(a, b)], axis=1)  # (m, 3, 3)
     det = jnp.sum(a * edges[:, 0], axis=-1)
     edges = edges * jnp.sign(det)[:, None, None]
-    x, y = _pixel_grid(camera, dtype)
+    x, y = camera.pixel_grid(dtype)  # pixel rays (x[i, j], y[i], 1) in camera space
 
     def draw(i, image):
         f = order[i]
         safe = jnp.maximum(f, 0)
         e = edges[safe]  # (3, 3)
-        # r = (x, y, -1): the three edge functions over the whole image
-        val = e[:, 0, None, None] * x[None, None, :] + e[:, 1, None, None] * y[None, :, None] - e[:, 2, None, None]
+        # r = (x, y, 1): the three edge functions over the whole image
+        val = e[:, 0, None, None] * x[None] + e[:, 1, None, None] * y[None, :, None] + e[:, 2, None, None]
         inside = jnp.all(val >= 0, axis=0) & (f >= 0) & (det[safe] != 0)
         return jnp.where(inside, labels[safe], image)
 

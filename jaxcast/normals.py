@@ -1,0 +1,125 @@
+"""Normals at hits: the geometric normal of the hit face, and smooth shading normals
+interpolated from a mesh's vertex normals.
+
+Both are plain JAX on top of :class:`~jaxcast.Hits` (jittable, vmappable and
+differentiable in the vertex positions through ``refit``), for any accelerator and for
+structures built from a list of meshes (``hits.geom`` picks the mesh).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .accel.base import is_accelerator
+from .geometry import Mesh, as_one_mesh
+from .query import Hits
+
+__all__ = ["hit_normals", "shading_normals", "face_rows"]
+
+
+def _check(accel: Any, hits: Any) -> None:
+    if not is_accelerator(accel):
+        raise ValueError(f"accel must be a jaxcast accelerator (BVH, BruteForce, ...), got {type(accel).__name__}")
+    if not isinstance(hits, Hits):
+        raise ValueError(f"hits must be a jaxcast.Hits, got {type(hits).__name__}")
+
+
+def face_rows(accel: Any) -> jax.Array:
+    """``(F,)`` int32: the row of ``accel.triangles`` holding each face of the (concatenated)
+    input mesh. For a :class:`~jaxcast.BSP`, whose fragments share their input face, one
+    of that face's fragments (they lie in its plane)."""
+    prim = accel.triangles.prim
+    count = int(prim.shape[0])
+    info = getattr(accel, "info", None)
+    if info is not None:  # a BSP may hold fewer fragments than input faces
+        count = max(count, int(dict(info.details).get("inputs", 0)))
+    rows = jnp.arange(prim.shape[0], dtype=jnp.int32)
+    # Rows of padding (prim = -1) are dropped.
+    return jnp.zeros((count,), jnp.int32).at[prim].set(rows, mode="drop")
+
+
+def _unit(v: jax.Array) -> jax.Array:
+    sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    return v * jax.lax.rsqrt(jnp.maximum(sq, jnp.finfo(v.dtype).tiny))
+
+
+def hit_normals(accel: Any, hits: Hits, rows: jax.Array | None = None) -> jax.Array:
+    """Unit geometric normal ``(v1 - v0) x (v2 - v0)`` of each hit face, ``(..., 3)``
+    like ``hits.t``; 0 where a ray missed.
+
+    The orientation follows the face's winding (outward for a consistently wound closed
+    mesh), not the ray: flip with ``-sign(n . d)`` for a normal facing the viewer.
+    Differentiable in the vertex positions (through ``refit``). ``rows``: a precomputed
+    :func:`face_rows` (saves an ``O(F)`` scatter per call).
+    """
+    _check(accel, hits)
+    rows = face_rows(accel) if rows is None else rows
+    hit = hits.prim >= 0
+    face = accel.triangles.global_prim(hits.geom, hits.prim)
+    coords = accel.triangles.coords[rows[jnp.where(hit, face, 0)]]
+    v0, v1, v2 = coords[..., 0:3], coords[..., 3:6], coords[..., 6:9]
+    n = _unit(jnp.cross(v1 - v0, v2 - v0))
+    return jnp.where(hit[..., None], n, 0)
+
+
+def corner_normals(meshes: Any) -> jax.Array | None:
+    """``(F, 3, 3)`` vertex normals at the three corners of every face of ``meshes`` (a
+    :class:`~jaxcast.Mesh` or the list a structure was built from), in the order of
+    their concatenation; ``None`` when no mesh carries vertex normals. A mesh without
+    them gets its faces' geometric normal at all three corners (flat)."""
+    meshes = [meshes] if isinstance(meshes, Mesh) else list(meshes)
+    as_one_mesh(meshes, "meshes")  # validates the list
+    if all(m.vertex_normals is None for m in meshes):
+        return None
+    parts = []
+    for m in meshes:
+        faces = np.asarray(m.faces)
+        if m.vertex_normals is not None:
+            parts.append(jnp.asarray(m.vertex_normals)[faces])
+        else:
+            v = jnp.asarray(m.vertices)[faces]
+            n = _unit(jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]))
+            parts.append(jnp.repeat(n[:, None], 3, axis=1))
+    dtype = jnp.result_type(*parts)
+    return jnp.concatenate([p.astype(dtype) for p in parts])
+
+
+def interpolate_corners(corners: jax.Array, hits: Hits, face: jax.Array) -> jax.Array:
+    """``(..., 3)`` unit interpolation ``(1-u-v) n0 + u n1 + v n2`` of ``corners``
+    ``(F, 3, 3)`` at faces ``face`` (indices into the concatenation); 0 at misses."""
+    hit = hits.prim >= 0
+    c = corners[jnp.where(hit, face, 0)]
+    u = hits.u.astype(c.dtype)[..., None]
+    v = hits.v.astype(c.dtype)[..., None]
+    n = _unit((1 - u - v) * c[..., 0, :] + u * c[..., 1, :] + v * c[..., 2, :])
+    return jnp.where(hit[..., None], n, 0)
+
+
+def shading_normals(accel: Any, hits: Hits, meshes: Any) -> jax.Array:
+    """Smooth unit normals at the hits, ``(..., 3)``: the vertex normals of ``meshes``
+    (the :class:`~jaxcast.Mesh` or list the structure was built from) interpolated
+    with the hit's barycentrics. Where a mesh has no vertex normals, the geometric
+    normal (:func:`hit_normals`); 0 at misses.
+
+    The vertex normals are those the meshes carry: a structure refit to moved vertices
+    keeps them (rotate them yourself for rigid motion). Interpolated normals need not
+    agree in sign with the geometric one on badly wound meshes.
+    """
+    _check(accel, hits)
+    meshes = [meshes] if isinstance(meshes, Mesh) else meshes
+    corners = corner_normals(meshes)
+    if corners is None:
+        return hit_normals(accel, hits)
+    faces = sum(m.num_faces for m in meshes)
+    if len(face_rows(accel)) < faces or (accel.triangles.geom_offsets is not None
+                                         and accel.triangles.geom_offsets.shape[0] != len(meshes) + 1):
+        raise ValueError("meshes must be the mesh or the list the accelerator was built from")
+    face = accel.triangles.global_prim(hits.geom, hits.prim)
+    smooth = interpolate_corners(corners, hits, face)
+    flat = hit_normals(accel, hits)
+    has = jnp.asarray([m.vertex_normals is not None for m in meshes])
+    return jnp.where(has[jnp.maximum(hits.geom, 0)][..., None], smooth, flat)
