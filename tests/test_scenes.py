@@ -180,3 +180,67 @@ def test_scene_materials_follow_geom(meshes):
     for g, a in enumerate(albedos):
         np.testing.assert_allclose(np.asarray(out.albedo)[geom == g], np.tile(a, ((geom == g).sum(), 1)),
                                    atol=1e-6)
+
+
+# --- normals ------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["BVH", "Grid"])
+def test_hit_normals_are_the_hit_faces_normals(name, parts, meshes, aimed):
+    o, d, target, _ = aimed
+    accel = ACCELERATORS[name](meshes)
+    hits = jc.closest_hit(accel, jc.Rays(o, d))
+    n = np.asarray(jc.hit_normals(accel, hits))
+    geom, prim = np.asarray(hits.geom), np.asarray(hits.prim)
+    for g, tm in enumerate(parts):
+        at = geom == g
+        np.testing.assert_allclose(n[at], tm.face_normals[prim[at]], atol=1e-5)
+    assert np.all(n[geom < 0] == 0)
+
+
+def test_shading_normals_interpolate_vertex_normals(parts):
+    sphere = parts[0]
+    smooth = jc.Mesh.from_trimesh(sphere, vertex_normals=True)
+    assert smooth.vertex_normals is not None
+    assert jc.Mesh.from_trimesh(sphere, vertex_normals=False).vertex_normals is None
+    meshes = [smooth, jc.Mesh.from_trimesh(parts[1], vertex_normals=False)]
+    bvh = jc.BVH.build(meshes)
+    rng = np.random.default_rng(0)
+    targets = np.concatenate([CENTERS[0] + rng.uniform(-0.5, 0.5, (256, 3)),
+                              CENTERS[1] + rng.uniform(-0.3, 0.3, (256, 3))])
+    o = targets + np.array([0.0, 5.0, 0.0])
+    rays = jc.Rays(o, targets - o)
+    hits = jc.closest_hit(bvh, rays)
+    shade = np.asarray(jc.shading_normals(bvh, hits, meshes))
+    flat = np.asarray(jc.hit_normals(bvh, hits))
+    geom = np.asarray(hits.geom)
+    point = o + np.where(geom >= 0, np.asarray(hits.t), 0)[:, None] * (targets - o)
+    radial = point - CENTERS[0]
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    on_sphere = geom == 0
+    err_smooth = np.linalg.norm(shade[on_sphere] - radial[on_sphere], axis=1)
+    err_flat = np.linalg.norm(flat[on_sphere] - radial[on_sphere], axis=1)
+    assert err_smooth.max() < 0.03 and err_smooth.mean() < 0.5 * err_flat.mean()
+    # The box has no vertex normals: its geometric normals.
+    np.testing.assert_allclose(shade[geom == 1], flat[geom == 1], atol=1e-6)
+
+
+def test_renderer_shades_smooth_meshes_smooth(parts):
+    sphere = parts[0]
+    cam = jc.Camera.look_at(CENTERS[0] + [0.0, 0.5, 3.0], CENTERS[0], fov_deg=45.0, width=32, height=32)
+    images = {}
+    for smooth in (False, True):
+        mesh = jc.Mesh.from_trimesh(sphere, vertex_normals=smooth)
+        out = jc.render(jc.Scene([mesh], lights=[jc.PointLight(CENTERS[0] + [2.0, 3.0, 3.0], 10.0)]), cam)
+        images[smooth] = out
+    hit = np.isfinite(np.asarray(images[True].depth))
+    rays = cam.rays()
+    point = np.asarray(rays.origins) + np.where(hit.reshape(-1), np.asarray(images[True].depth).reshape(-1), 0)[:, None] * np.asarray(rays.directions)
+    radial = point - CENTERS[0]
+    radial = (radial / np.linalg.norm(radial, axis=1, keepdims=True)).reshape(32, 32, 3)
+    err = {k: np.linalg.norm(np.asarray(v.normal) - radial, axis=-1)[hit] for k, v in images.items()}
+    assert err[True].max() < 0.03 and err[True].mean() < 0.5 * err[False].mean()
+    # Neighbouring pixels' shading changes gradually: no facet edges.
+    img = np.asarray(images[True].image)[..., 0]
+    both = hit[:, 1:] & hit[:, :-1]
+    jump_smooth = np.abs(np.diff(img, axis=1))[both]
+    jump_flat = np.abs(np.diff(np.asarray(images[False].image)[..., 0], axis=1))[both]
+    assert np.percentile(jump_smooth, 99) < 0.6 * np.percentile(jump_flat, 99)

@@ -64,6 +64,7 @@ import numpy as np
 
 from ..query import Hits, closest_hit, any_hit
 from ..rays import Camera, Rays
+from ..normals import interpolate_corners
 from ..spawn import spawn
 from .scene import Scene
 
@@ -103,8 +104,9 @@ class RenderResult(NamedTuple):
       image: ``(H, W, 3)`` linear RGB.
       depth: ``(H, W)`` distance from the eye to the visible point; ``inf`` where the ray
         misses.
-      normal: ``(H, W, 3)`` unit geometric normal of the visible face, turned toward the
-        camera; 0 where the ray misses.
+      normal: ``(H, W, 3)`` unit normal the point is shaded with, turned toward the
+        camera: interpolated vertex normals for meshes with ``vertex_normals`` (smooth
+        shading), else the face's geometric normal; 0 where the ray misses.
       albedo: ``(H, W, 3)`` material albedo of the visible point; the background colour
         where the ray misses.
       stats: :class:`RenderStats`.
@@ -183,6 +185,12 @@ def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
     n = _safe_normalize(jnp.cross(v1 - v0, v2 - v0))
     d = rays.directions.astype(dtype)
     n = jnp.where(jnp.sum(n * d, axis=-1, keepdims=True) > 0, -n, n)  # two-sided
+    if scene.corner_normals is not None:
+        # Smooth shading: interpolated vertex normals, turned to the geometric normal's
+        # side (the one facing the ray).
+        smooth = interpolate_corners(scene.corner_normals.astype(dtype), hits, face)
+        smooth = jnp.where(jnp.sum(smooth * n, axis=-1, keepdims=True) < 0, -smooth, smooth)
+        n = jnp.where(jnp.sum(smooth * smooth, axis=-1, keepdims=True) > 0, smooth, n)
     t = jnp.where(hit, hits.t, 0).astype(dtype)  # no inf * 0 in values or gradients
     point = rays.origins.astype(dtype) + t[:, None] * d
     material = jnp.where(hit, hits.geom, 0)

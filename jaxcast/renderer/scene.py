@@ -27,6 +27,7 @@ import numpy as np
 from .._pytree import pytree_dataclass, replace, static_field
 from ..accel.bvh import BVH
 from ..geometry import Mesh, float_dtype
+from ..normals import corner_normals
 
 __all__ = ["Material", "PointLight", "Scene", "DEFAULT_BACKGROUND", "DEFAULT_ALBEDO"]
 
@@ -192,13 +193,17 @@ class Scene:
     Attributes (pytree leaves): ``bvh`` (one tree over all meshes; a hit's ``geom`` is
     its mesh, hence its material), ``face_row`` ``(F,)`` int32 the row in
     ``bvh.triangles`` of each face of the meshes' concatenation, ``materials``,
-    ``lights``, ``background``, ``ambient``,
+    ``corner_normals`` ``(F, 3, 3)`` the vertex normals at each face's corners (meshes
+    with ``vertex_normals`` shade smooth; a mesh without them gets its face normal at
+    every corner) or ``None`` when no mesh has them (flat shading), ``lights``,
+    ``background``, ``ambient``,
     ``ao_distance``. Static: ``ambient_occlusion``, ``max_bounces``, ``ao_seed``,
     ``vertex_counts`` (vertices per mesh, for :meth:`refit`).
     """
 
     bvh: BVH
     face_row: jax.Array
+    corner_normals: Any
     materials: tuple
     lights: tuple
     background: jax.Array
@@ -245,7 +250,7 @@ class Scene:
             raise ValueError(f"ao_distance must be > 0, got {float(ao_distance)!r}")
 
         for k, v in dict(
-            bvh=bvh, face_row=jnp.asarray(face_row),
+            bvh=bvh, face_row=jnp.asarray(face_row), corner_normals=corner_normals(meshes),
             materials=materials, lights=lights, background=background, ambient=ambient,
             ao_distance=ao_distance, ambient_occlusion=samples, max_bounces=int(max_bounces),
             ao_seed=int(ao_seed), vertex_counts=tuple(m.num_vertices for m in meshes),
@@ -283,7 +288,8 @@ class Scene:
 
         ``vertices``: a sequence with one ``(V_i, 3)`` array per mesh, or one ``(V, 3)``
         array of all meshes' vertices in order. Gradients of a render then reach these
-        vertices (see :meth:`jaxcast.BVH.refit`).
+        vertices (see :meth:`jaxcast.BVH.refit`). Smooth-shading normals
+        (``corner_normals``) are kept as built.
         """
         if isinstance(vertices, (list, tuple)):
             if len(vertices) != len(self.vertex_counts):

@@ -1,0 +1,40 @@
+"""The examples run from a fresh clone and write their files (tiny sizes)."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+EXAMPLES = os.path.join(os.path.dirname(__file__), os.pardir, "examples")
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, os.path.join(EXAMPLES, f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_lidar_scan_example(tmp_path, capsys):
+    out = tmp_path / "scan"
+    assert _load("lidar_scan").main(["--beams", "4", "--azimuths", "32", "--out", str(out)]) == 0
+    cloud = trimesh.load(out / "lidar_scan.ply")
+    assert 0 < len(cloud.vertices) <= 3 * 4 * 32
+    # Every point lies inside the room (10 x 8 x 3 m, floor at z = 0), up to the noise.
+    assert np.all(np.abs(cloud.vertices[:, :2]) <= [5.1, 4.1]) and cloud.vertices[:, 2].min() > -0.1
+    assert Image.open(out / "lidar_scan.png").size[0] > 0
+    assert "returns" in capsys.readouterr().out
+
+
+def test_depth_from_calibration_example(tmp_path):
+    out = tmp_path / "depth"
+    assert _load("depth_from_calibration").main(["--width", "32", "--height", "24", "--out", str(out)]) == 0
+    depth = np.asarray(Image.open(out / "depth.png"))
+    assert depth.shape == (24, 32) and depth.dtype == np.uint16
+    assert (depth > 0).mean() > 0.5 and 300 < depth[depth > 0].min() < depth.max() < 6000
+    assert np.asarray(Image.open(out / "depth_preview.png")).shape == (24, 32)
