@@ -37,7 +37,7 @@ from .._shapes import bucket, pad_rows
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from . import bvh_host
-from .base import (Accelerator, BuildInfo, array_bytes, check_choice, check_int,
+from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_choice, check_int,
                    check_refit_vertices, gather_rows, triangle_distance)
 from .stack import NO_NODE, read_slot, write_slot
 
@@ -340,6 +340,7 @@ class BVH(Accelerator):
     info: BuildInfo = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, leaf_size: int = 4, bins: int = 16, *,
               method: str = "auto") -> "BVH":
         """Build a BVH over a mesh.
@@ -467,7 +468,7 @@ class BVH(Accelerator):
         def pad(x, fill):
             return pad_rows(x, bucket(x.shape[0]), fill)
 
-        triangles = TriangleTable(coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
+        triangles = replace(self.triangles, coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
         return replace(self, triangles=triangles, node_bounds=pad(self.node_bounds, jnp.nan),
                        node_children=pad(self.node_children, 0), faces=None, leaf_rows=None,
                        levels=(), num_vertices=0, stack_size=-(-self.stack_size // 8) * 8)

@@ -48,7 +48,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import (BuildInfo, check_build_mesh, check_int, gather_rows, select_lanes,
+from .base import (BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows, select_lanes,
                    test_triangles)
 from .cells import CellListed, check_overlap, list_cells, listing_margin, scene_box
 
@@ -103,6 +103,7 @@ class Grid(CellListed):
     cells_per_step: int = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, resolution: Any = None, *, overlap: str = "triangle",
               cells_per_step: int = 2) -> "Grid":
         """Build on the host (NumPy, vectorized over (cell, triangle) pairs).

@@ -43,7 +43,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, check_build_mesh, check_int, gather_rows, test_triangles
+from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows, test_triangles
 from .stack import NO_NODE, read_slot
 from .cells import CellListed, check_overlap, listing_margin, scene_box, triangle_box_overlap
 
@@ -159,6 +159,7 @@ class Octree(CellListed):
     stack_size: int = static_field()
 
     @classmethod
+    @accepts_meshes
     def build(cls, mesh: Mesh, max_depth: int | None = None, leaf_size: int = 8, *,
               overlap: str = "triangle") -> "Octree":
         """Build on the host (NumPy, one level at a time, vectorized over pairs).

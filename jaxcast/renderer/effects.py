@@ -40,7 +40,7 @@ are shaded as diffuse. Scenes without mirror materials make no host decision at 
 ``jax.jit(render)`` and ``jax.make_jaxpr`` trace them end to end.
 
 **Gradients** flow to light positions and intensities, albedo, mirror weights,
-background, ambient, camera pose (``cam.eye``, ``cam.rotation``, ``cam.fov_deg``) and
+background, ambient, camera pose and intrinsics (``cam.eye``, ``cam.rotation``, ``cam.K``) and
 vertices (:meth:`Scene.refit`), through the smooth hit attributes of
 :func:`jaxcast.closest_hit` and of the reflected rays (:func:`jaxcast.spawn` keeps the
 hit point's gradient). Not differentiated: which triangle a ray hits (silhouettes,
@@ -64,6 +64,7 @@ import numpy as np
 
 from ..query import Hits, closest_hit, any_hit
 from ..rays import Camera, Rays
+from ..normals import interpolate_corners
 from ..spawn import spawn
 from .scene import Scene
 
@@ -103,8 +104,9 @@ class RenderResult(NamedTuple):
       image: ``(H, W, 3)`` linear RGB.
       depth: ``(H, W)`` distance from the eye to the visible point; ``inf`` where the ray
         misses.
-      normal: ``(H, W, 3)`` unit geometric normal of the visible face, turned toward the
-        camera; 0 where the ray misses.
+      normal: ``(H, W, 3)`` unit normal the point is shaded with, turned toward the
+        camera: interpolated vertex normals for meshes with ``vertex_normals`` (smooth
+        shading), else the face's geometric normal; 0 where the ray misses.
       albedo: ``(H, W, 3)`` material albedo of the visible point; the background colour
         where the ray misses.
       stats: :class:`RenderStats`.
@@ -175,7 +177,7 @@ def _safe_normalize(v: jax.Array) -> jax.Array:
 @jax.jit
 def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
     hit = hits.prim >= 0
-    face = jnp.where(hit, hits.prim, 0)
+    face = jnp.where(hit, scene.bvh.triangles.global_prim(hits.geom, hits.prim), 0)
     coords = scene.bvh.triangles.coords[scene.face_row[face]]
     dtype = jnp.result_type(coords.dtype, rays.origins.dtype)
     coords = coords.astype(dtype)
@@ -183,9 +185,15 @@ def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
     n = _safe_normalize(jnp.cross(v1 - v0, v2 - v0))
     d = rays.directions.astype(dtype)
     n = jnp.where(jnp.sum(n * d, axis=-1, keepdims=True) > 0, -n, n)  # two-sided
+    if scene.corner_normals is not None:
+        # Smooth shading: interpolated vertex normals, turned to the geometric normal's
+        # side (the one facing the ray).
+        smooth = interpolate_corners(scene.corner_normals.astype(dtype), hits, face)
+        smooth = jnp.where(jnp.sum(smooth * n, axis=-1, keepdims=True) < 0, -smooth, smooth)
+        n = jnp.where(jnp.sum(smooth * smooth, axis=-1, keepdims=True) > 0, smooth, n)
     t = jnp.where(hit, hits.t, 0).astype(dtype)  # no inf * 0 in values or gradients
     point = rays.origins.astype(dtype) + t[:, None] * d
-    material = scene.face_material[face]
+    material = jnp.where(hit, hits.geom, 0)
     albedo = jnp.stack([m.albedo for m in scene.materials]).astype(dtype)[material]
     mirror = jnp.stack([m.mirror for m in scene.materials]).astype(dtype)[material]
     zero = jnp.zeros_like(mirror)
@@ -402,8 +410,9 @@ def render(scene: Scene, cam: Camera, *, profile: bool = False,
 
     Jittable (``jax.jit(lambda s, c: jc.render(s, c).image)``) and differentiable; see
     the module docstring for what the gradient ignores. Bad input raises ``ValueError``
-    naming the argument (zero-size images and ``fov_deg`` outside (0, 180) are rejected
-    by :meth:`jaxcast.Camera.look_at`; ``render`` re-checks a camera built otherwise).
+    naming the argument (zero-size images, ``fov_deg`` outside (0, 180) and bad
+    intrinsics are rejected by :meth:`jaxcast.Camera.look_at` and
+    :meth:`jaxcast.Camera.from_intrinsics`; ``render`` re-checks a camera built otherwise).
     """
     _check_scene(scene)
     if not isinstance(cam, Camera):
@@ -412,9 +421,10 @@ def render(scene: Scene, cam: Camera, *, profile: bool = False,
         size = getattr(cam, name)
         if not isinstance(size, (int, np.integer)) or size < 1:
             raise ValueError(f"cam.{name} must be a positive integer, got {size!r}")
-    fov = _concrete(cam.fov_deg)
-    if fov is not None and not (0 < float(fov) < 180):
-        raise ValueError(f"cam.fov_deg must lie in (0, 180), got {float(fov)!r}")
+    k = _concrete(cam.K)
+    if k is not None and (k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] == 0
+                          or k[1, 1] == 0):
+        raise ValueError(f"cam.K must be a finite 3x3 matrix with non-zero focal lengths, got {k.tolist()}")
     h, w = cam.height, cam.width
     color, depth, normal, albedo, stats = render_rays(
         scene, cam.rays(), profile=profile, mirror_capacity=mirror_capacity)
