@@ -1,0 +1,266 @@
+"""Test helpers: independent float64 references, random rays and soups, test meshes.
+
+Shared by the test suite and the benchmarks (both import this module), and usable to
+check an accelerator of your own. Everything here is plain NumPy in float64, written
+from the textbook formulas and sharing no code with the package's kernels, builds or
+queries, so a bug there cannot hide in its own reference. None of it is fast: the
+brute forces test every ray against every triangle.
+
+=============================  =========================================================
+helper                         what it gives
+=============================  =========================================================
+:func:`brute_force`            closest hit of every ray: ``(t, prim, u, v)``
+:func:`hit_distances`          ``(R, F)`` distance of every ray to every triangle
+:func:`all_hits_reference`     every hit distance per ray, sorted (a list of arrays)
+:func:`random_rays`            rays from a shell around a box towards its centre
+:func:`random_box_rays`        rays from a sphere around a box towards points inside it
+:func:`random_soup`            random overlapping, intersecting triangles
+:func:`inside_points`          points strictly inside a closed mesh (float64 parity)
+:func:`triangle_box_overlap`   triangle/box overlap by a 2D linear program (not SAT)
+:func:`load_trimesh`           the test meshes (``fandisk``, ``rocker-arm``)
+=============================  =========================================================
+
+Test meshes live in the repository's ``tests/data``, which a source checkout has and
+an installed package does not: :func:`load_trimesh` looks there (found relative to
+this file, so a clone or an editable install works), or in ``data_dir`` when given.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+from typing import Any
+
+import numpy as np
+
+__all__ = ["brute_force", "hit_distances", "all_hits_reference", "random_rays",
+           "random_box_rays", "random_soup", "inside_points", "triangle_box_overlap",
+           "load_trimesh", "repo_data_dir"]
+
+
+# --- meshes -----------------------------------------------------------------------------
+def repo_data_dir() -> str:
+    """``tests/data`` of the source checkout this module sits in.
+
+    Raises ``FileNotFoundError`` when there is none (an installed package ships no test
+    data): pass ``data_dir`` to :func:`load_trimesh` then.
+    """
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        "tests", "data")
+    if not os.path.isdir(path):
+        raise FileNotFoundError(
+            f"no tests/data next to the jaxcast package (looked for {path}); test meshes "
+            "come with a source checkout: pass data_dir= to load_trimesh")
+    return path
+
+
+def load_trimesh(name: str, data_dir: str | os.PathLike | None = None):
+    """A test mesh ``<data_dir>/<name>.obj.gz`` as an unprocessed ``trimesh.Trimesh``
+    (vertex and face order as in the file). ``data_dir``: default
+    :func:`repo_data_dir`."""
+    import trimesh
+
+    folder = repo_data_dir() if data_dir is None else os.fspath(data_dir)
+    with gzip.open(os.path.join(folder, f"{name}.obj.gz"), "rb") as f:
+        return trimesh.load(io.BytesIO(f.read()), file_type="obj", process=False)
+
+
+# --- ray/triangle references --------------------------------------------------------------
+def _intersect(v0, e1, e2, o, d):
+    """Cramer's rule for rays ``(R, 1, 3)`` against triangles ``(F, 3)``: ``(t, u, w,
+    det)``, each ``(R, F)``. No culling: both sides."""
+    p = np.cross(d, e2[None])
+    det = np.einsum("rfk,fk->rf", p, e1)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = 1.0 / det
+        sv = o - v0[None]
+        u = np.einsum("rfk,rfk->rf", sv, p) * inv
+        q = np.cross(sv, e1[None])
+        w = np.einsum("rfk,rfk->rf", np.broadcast_to(d, q.shape), q) * inv
+        t = np.einsum("fk,rfk->rf", e2, q) * inv
+    return t, u, w, det
+
+
+def _prepare(vertices, faces, origins, directions, tmin, tmax):
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces).reshape(-1, 3)
+    o = np.asarray(origins, np.float64).reshape(-1, 3)
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    n = o.shape[0]
+    tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n,))
+    tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
+    v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    return v0, v1 - v0, v2 - v0, o, d, tmin, tmax
+
+
+def _chunks(v0, e1, e2, o, d, tmin, tmax, chunk, edge_tolerance):
+    """Per chunk of rays: ``(start, t, u, w)`` with ``t = inf`` where a ray misses."""
+    tol = edge_tolerance
+    for s in range(0, o.shape[0], chunk):
+        t, u, w, det = _intersect(v0, e1, e2, o[s:s + chunk, None, :], d[s:s + chunk, None, :])
+        with np.errstate(invalid="ignore"):
+            ok = (det != 0) & (u >= -tol) & (w >= -tol) & (u + w <= 1 + tol)
+            ok &= (t >= tmin[s:s + chunk, None]) & (t <= tmax[s:s + chunk, None])
+        yield s, np.where(ok, t, np.inf), u, w
+
+
+def brute_force(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf,
+                chunk=256, edge_tolerance=0.0):
+    """Closest hit of every ray against every triangle, float64.
+
+    Plane intersection plus inside test by barycentrics (Cramer's rule), computed in
+    float64 from the inputs. A hit needs ``u, v, 1-u-v >= -edge_tolerance`` (a positive
+    tolerance grows every triangle, a negative one shrinks it) and ``tmin <= t <= tmax``
+    (scalars or ``(N,)``). Of equal distances the lowest face index wins.
+
+    Returns ``(t, prim, u, v)`` ``(N,)`` each; misses have ``t = inf, prim = -1``,
+    ``u = v = 0``.
+    """
+    v0, e1, e2, o, d, tmin, tmax = _prepare(vertices, faces, origins, directions, tmin, tmax)
+    n = o.shape[0]
+    best_t = np.full(n, np.inf)
+    best_p = np.full(n, -1, np.int64)
+    best_u = np.zeros(n)
+    best_v = np.zeros(n)
+    for s, t, u, w in _chunks(v0, e1, e2, o, d, tmin, tmax, chunk, edge_tolerance):
+        k = np.argmin(t, axis=1)
+        rows = np.arange(k.size)
+        tk = t[rows, k]
+        hit = np.isfinite(tk)
+        best_t[s:s + chunk] = tk
+        best_p[s:s + chunk] = np.where(hit, k, -1)
+        best_u[s:s + chunk] = np.where(hit, u[rows, k], 0)
+        best_v[s:s + chunk] = np.where(hit, w[rows, k], 0)
+    return best_t, best_p, best_u, best_v
+
+
+def hit_distances(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf, chunk=256,
+                  edge_tolerance=0.0) -> np.ndarray:
+    """``(N, F)`` float64 distance of every ray to every triangle, ``inf`` where it
+    misses; the hit rule is :func:`brute_force`'s (``tmin <= t <= tmax``; pass
+    ``tmin=np.nextafter(0, 1)`` for ``t > 0``)."""
+    v0, e1, e2, o, d, tmin, tmax = _prepare(vertices, faces, origins, directions, tmin, tmax)
+    out = np.full((o.shape[0], v0.shape[0]), np.inf)
+    for s, t, _, _ in _chunks(v0, e1, e2, o, d, tmin, tmax, chunk, edge_tolerance):
+        out[s:s + chunk] = t
+    return out
+
+
+def all_hits_reference(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf) -> list:
+    """Every hit distance of each ray, sorted ascending: a list of ``N`` arrays. Each
+    triangle the ray meets counts (a crossing through a shared edge is listed once per
+    triangle that contains it)."""
+    t = hit_distances(vertices, faces, origins, directions, tmin, tmax)
+    return [np.sort(row[np.isfinite(row)]) for row in t]
+
+
+# --- random input ----------------------------------------------------------------------------
+def random_rays(rng, lo, hi, n, spread=1.0, target_spread=0.3):
+    """``(origins, directions)`` float64 ``(n, 3)``: rays from a shell around the box
+    ``lo, hi`` (radius ``(0.75 + spread)`` diagonals from its centre) towards normally
+    distributed points around the centre (``target_spread`` diagonals)."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    c, r = (lo + hi) / 2, np.linalg.norm(hi - lo)
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = c + dirs * r * (0.75 + spread)
+    targets = c + rng.normal(size=(n, 3)) * r * target_spread
+    return origins, targets - origins
+
+
+def random_box_rays(rng, lo, hi, n, dtype=np.float32):
+    """Incoherent rays ``(origins, directions)`` of ``dtype``: from random points on the
+    sphere of radius one diagonal around the box ``lo, hi`` towards uniformly random
+    points inside the box (the benchmarks' random rays)."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    c, r = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    origins = c + u * r
+    targets = rng.uniform(lo, hi, size=(n, 3))
+    return origins.astype(dtype), (targets - origins).astype(dtype)
+
+
+def random_soup(rng, n, scale=1.0):
+    """``n`` random triangles around points of the cube ``[-1, 1]^3`` (vertex offsets
+    of 0.15 normal), overlapping and intersecting: vertices ``(3n, 3)``, faces
+    ``(n, 3)``, both scaled by ``scale``."""
+    centers = rng.uniform(-1, 1, size=(n, 1, 3))
+    tris = centers + rng.normal(size=(n, 3, 3)) * 0.15
+    return (tris.reshape(-1, 3) * scale), np.arange(3 * n).reshape(n, 3)
+
+
+def inside_points(tm: Any, n: int, rng, oversample: int = 4) -> np.ndarray:
+    """Up to ``n`` points strictly inside the closed ``trimesh.Trimesh`` ``tm``:
+    ``oversample * n`` surface samples pushed inwards by 1% of the diagonal, kept where
+    the float64 parity of the crossings along three random directions says inside,
+    unanimously."""
+    import trimesh
+
+    pts, face = trimesh.sample.sample_surface(tm, oversample * n, seed=int(rng.integers(1 << 30)))
+    scale = np.linalg.norm(tm.extents)
+    pts = pts - tm.face_normals[face] * 0.01 * scale
+    votes = []
+    for _ in range(3):
+        d = rng.normal(size=3)
+        dirs = np.broadcast_to(d / np.linalg.norm(d), pts.shape)
+        count = np.zeros(len(pts), int)
+        tmin = np.zeros(len(pts))
+        active = np.arange(len(pts))
+        for _ in range(40):  # follow each ray from crossing to crossing
+            t, _, _, _ = brute_force(tm.vertices, tm.faces, pts[active], dirs[active],
+                                     tmin=tmin[active], chunk=64)
+            hit = np.isfinite(t)
+            count[active[hit]] += 1
+            tmin[active[hit]] = t[hit] * (1 + 1e-9) + 1e-9 * scale
+            active = active[hit]
+            if not active.size:
+                break
+        votes.append(count % 2 == 1)
+    return pts[np.all(votes, axis=0)][:n]
+
+
+# --- structure -------------------------------------------------------------------------------
+def triangle_box_overlap(tris, lo, hi, tol=0.0) -> np.ndarray:
+    """Does each triangle ``(K, 3, 3)`` meet the closed box ``[lo, hi]`` (``(K, 3)``
+    each)? float64, pairwise.
+
+    A 2D linear program rather than a separating-axis test: a point ``v0 + u e1 + w e2``
+    with ``u, w >= 0, u + w <= 1`` inside the box exists iff some vertex of the
+    feasible polygon does, and every vertex is where two of the nine constraint lines
+    cross; so the 36 crossings are tested against all constraints, the box grown by
+    ``tol`` (scene units) on every side.
+    Non-degenerate triangles only (a zero-area triangle gives no feasible polygon
+    vertices here).
+    """
+    tris = np.asarray(tris, np.float64)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    k = tris.shape[0]
+    # Constraints a . (u, w) <= b: (K, 9, 2) and (K, 9).
+    a = np.zeros((k, 9, 2))
+    b = np.zeros((k, 9))
+    a[:, 0] = [-1, 0]
+    a[:, 1] = [0, -1]
+    a[:, 2] = [1, 1]
+    b[:, 2] = 1
+    for axis in range(3):
+        g = np.stack([e1[:, axis], e2[:, axis]], axis=1)
+        a[:, 3 + axis] = g  # v0 + g . x <= hi
+        b[:, 3 + axis] = hi[:, axis] - v0[:, axis]
+        a[:, 6 + axis] = -g  # v0 + g . x >= lo
+        b[:, 6 + axis] = v0[:, axis] - lo[:, axis]
+    slack = np.array([0.0] * 3 + [float(tol)] * 6)  # the box grown by tol
+    i, j = np.triu_indices(9, 1)
+    ai, aj = a[:, i], a[:, j]  # (K, 36, 2)
+    det = ai[..., 0] * aj[..., 1] - ai[..., 1] * aj[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (b[:, i] * aj[..., 1] - b[:, j] * ai[..., 1]) / det
+        y = (ai[..., 0] * b[:, j] - aj[..., 0] * b[:, i]) / det
+        pts = np.stack([x, y], axis=-1)  # (K, 36, 2)
+        lhs = np.einsum("kcd,kpd->kpc", a, pts)  # (K, 36, 9)
+        scale = np.abs(a).sum(-1)[:, None, :] * (np.abs(pts).sum(-1, keepdims=True) + 1)
+        ok = np.all(lhs <= b[:, None, :] + slack + 1e-12 * scale, axis=-1)
+    ok &= np.abs(det) > 0
+    return ok.any(axis=1)
