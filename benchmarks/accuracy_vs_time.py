@@ -7,7 +7,7 @@ Three measurements, all in one run (the machine is shared: compare within a run)
 1. **Price list.** For each configuration (kernel ``moller``/``watertight``, float32 or
    float64, accelerator and its main parameter): throughput of ``closest_hit`` on
    incoherent rays (Mrays/s, median of repeats) and, on the same rays, hit/miss
-   disagreement with a float64 NumPy brute force (``tests/reference.py``, run on the
+   disagreement with a float64 NumPy brute force (``jaxcast.testing``, run on the
    same float32-rounded inputs) and the relative error of ``t``; plus leaks per million
    on rays from inside the closed meshes aimed exactly at vertices and edge midpoints
    (a leak: the ray escapes without hitting anything; a subset of the rays of 2 for
@@ -38,9 +38,9 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+sys.path.insert(0, os.path.dirname(HERE))  # this checkout's jaxcast
 from common import RESULTS, machine, median_time  # noqa: E402
-from reference import inside_points  # noqa: E402  (tests/reference.py)
+from jaxcast.testing import brute_force, inside_points, load_trimesh, random_box_rays  # noqa: E402
 
 CHUNK = 1 << 18  # rays per query call in the big runs: one compiled shape
 
@@ -77,12 +77,7 @@ class LeakRays:
 def random_rays(tm, n: int, rng, bounds=None):
     """Incoherent rays: from a sphere around the mesh towards points in its box."""
     lo, hi = tm.bounds if bounds is None else bounds
-    c, r = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    o = c + u * r
-    d = rng.uniform(lo, hi, size=(n, 3)) - o
-    return o.astype(np.float32), d.astype(np.float32)
+    return random_box_rays(rng, lo, hi, n)
 
 
 def padded(o, d, size):
@@ -117,7 +112,6 @@ def price_list(args, meshes, small, rng):
     import jax.numpy as jnp
 
     import jaxcast as jc
-    from reference import brute_force
 
     configs = [("BVH", 2), ("BVH", 4), ("BVH", 8), ("Grid", None), ("Octree", 8)]
     if not args.quick:
@@ -359,8 +353,6 @@ def main() -> None:
 
     import jax
     import trimesh
-
-    from reference import load_trimesh
 
     print(f"machine: {machine()}")
     rng = np.random.default_rng(0)

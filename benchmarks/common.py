@@ -48,15 +48,10 @@ def camera_rays(mesh, width: int, height: int, fov_deg: float = 40.0,
 
 def random_rays(mesh, n: int, seed: int = 0):
     """Incoherent rays: random points on a sphere around the mesh towards random points
-    inside its box."""
-    rng = np.random.default_rng(seed)
-    lo, hi = mesh.bounds()
-    center, r = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
-    u = rng.normal(size=(n, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    origins = center + u * r
-    targets = rng.uniform(lo, hi, size=(n, 3))
-    return origins.astype(np.float32), (targets - origins).astype(np.float32)
+    inside its box (:func:`jaxcast.testing.random_box_rays`), float32."""
+    from jaxcast.testing import random_box_rays
+
+    return random_box_rays(np.random.default_rng(seed), *mesh.bounds(), n)
 
 
 def median_time(fn: Callable[[], object], repeats: int = 5) -> float:

@@ -1,6 +1,6 @@
 """BSP trees: build, painter's order, ray casting and the painter's renderer.
 
-Checked against float64 NumPy brute force written here and in ``reference``: every
+Checked against float64 NumPy brute force (``jaxcast.testing``, and a 2D one here): every
 fragment listed once, nearer fragments drawn later along any sight line, fragments
 tiling their input polygons, the painter image equal to the closest-hit image away
 from edges, and BSP ray casting equal to the BVH. Scenes are small (<= 60 triangles,
@@ -18,25 +18,16 @@ import jax.numpy as jnp
 
 import jaxcast as jc
 from jaxcast.renderer.painter import render_painter
-from reference import brute_force, random_rays, random_soup
+from jaxcast.testing import brute_force, hit_distances, random_rays, random_soup
 
 
 # --- float64 NumPy helpers --------------------------------------------------------------
-def all_hits_3d(tris, origins, directions):
-    """``(R, m)`` hit distance of every ray against every triangle (inf: miss)."""
+def fragment_distances(tris, origins, directions):
+    """``(R, m)`` distance of every ray to every fragment (inf: miss), ``t > 0``: the
+    shared float64 reference on the fragments as a triangle soup."""
     tris = np.asarray(tris, np.float64)
-    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
-    d = directions[:, None, :]
-    p = np.cross(d, e2[None])
-    det = np.einsum("rmk,mk->rm", p, e1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = origins[:, None, :] - v0[None]
-        u = np.einsum("rmk,rmk->rm", s, p) / det
-        q = np.cross(s, e1[None])
-        v = np.einsum("rmk,rmk->rm", np.broadcast_to(d, q.shape), q) / det
-        t = np.einsum("mk,rmk->rm", e2, q) / det
-    ok = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
-    return np.where(ok, t, np.inf)
+    faces = np.arange(3 * len(tris)).reshape(-1, 3)
+    return hit_distances(tris.reshape(-1, 3), faces, origins, directions, tmin=np.nextafter(0, 1))
 
 
 def all_hits_2d(segs, origins, directions):
@@ -72,6 +63,7 @@ def assert_back_to_front(order, hits, tol):
         ri, rj = np.broadcast_arrays(rank[hit][:, None], rank[hit][None, :])
         assert np.all(ri[nearer] > rj[nearer]), "a nearer fragment is drawn before a farther one"
         checked += int(nearer.sum())
+    assert checked > 0, "no sight line met two fragments at different distances: nothing compared"
     return checked
 
 
@@ -294,7 +286,7 @@ def test_nearer_fragment_drawn_later(soup_tree, viewers, soup_orders):
     checked = 0
     for viewer, order in zip(viewers, soup_orders):
         toward = rng.uniform(-0.8, 0.8, size=(800, 3)) - viewer  # rays through the soup
-        hits = all_hits_3d(soup_tree.fragments, np.broadcast_to(viewer.astype(np.float64), toward.shape), toward)
+        hits = fragment_distances(soup_tree.fragments, np.broadcast_to(viewer.astype(np.float64), toward.shape), toward)
         checked += assert_back_to_front(order, hits, 1e-5)
     assert checked > 1000  # many overlapping pairs were compared
 
@@ -311,7 +303,7 @@ def test_viewer_on_a_plane():
         order = jc.painter_order(tree, viewer.astype(np.float32))
         assert sorted(np.asarray(order).tolist()) == list(range(tree.num_fragments))
         dirs = sphere_directions(rng, 300, 3)
-        hits = all_hits_3d(tree.fragments, np.broadcast_to(viewer, dirs.shape), dirs)
+        hits = fragment_distances(tree.fragments, np.broadcast_to(viewer, dirs.shape), dirs)
         assert_back_to_front(order, hits, 1e-5)
         if viewer[2] == 0:  # with culling, the root seen edge-on is dropped
             culled = np.asarray(jc.painter_order(tree, viewer.astype(np.float32), cull_backfaces=True))

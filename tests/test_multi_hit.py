@@ -7,28 +7,9 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import random_soup
+from jaxcast.testing import all_hits_reference, random_soup
 
 N = 128  # one ray count throughout, so programs are shared
-
-
-def all_hits_reference(vertices, faces, origins, directions):
-    """Every hit distance per ray, float64 Moller-Trumbore, sorted."""
-    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
-    e1, e2 = v1 - v0, v2 - v0
-    out = []
-    for o, d in zip(origins, directions):
-        p = np.cross(d, e2)
-        det = np.einsum("fk,fk->f", e1, p)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = o - v0
-            u = np.einsum("fk,fk->f", s, p) / det
-            q = np.cross(s, e1)
-            w = q @ d / det
-            t = np.einsum("fk,fk->f", e2, q) / det
-        ok = (det != 0) & (u >= 0) & (w >= 0) & (u + w <= 1) & (t >= 0)
-        out.append(np.sort(t[ok]))
-    return out
 
 
 @pytest.mark.parametrize("scale", [1e-8, 1.0, 1e8])

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import brute_force, inside_points
+from jaxcast.testing import brute_force, inside_points
 
 
 def _vertex_and_edge_targets(tm: trimesh.Trimesh, n: int, rng) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import brute_force
+from jaxcast.testing import brute_force
 
 REL_T = 1e-5
 
