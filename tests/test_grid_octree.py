@@ -1,6 +1,9 @@
 """Grid and octree against the float64 NumPy reference and BruteForce.
 
-Ray batches share a few shapes (N_RAYS, N_SMALL) so compiled programs are reused.
+Meshes and ray batches are conftest's (fandisk, the soup, N_RAYS rays each) plus a few
+hand-made scenes of N_SMALL rays, so compiled programs are reused. The contract suite
+(``test_contract.py``) checks both structures' every query and their builds' cell
+lists; this file holds their parameter corners and hard rays.
 """
 
 from __future__ import annotations
@@ -8,10 +11,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import jaxcast as jc
-from reference import brute_force, load_trimesh, random_rays, random_soup
+import trimesh
 
-N_RAYS = 600
+import jaxcast as jc
+from jaxcast.testing import brute_force, random_rays
+
 N_SMALL = 64
 REL = 1e-5
 
@@ -20,8 +24,10 @@ def _mesh(vertices, faces):
     return jc.Mesh(np.asarray(vertices, np.float32), np.asarray(faces))
 
 
-def _check_against_reference(accel, mesh, origins, directions, tmin=0.0, tmax=np.inf):
-    """Closest and any hit of ``accel`` agree with the float64 brute force."""
+def _check_against_reference(accel, mesh, origins, directions, tmin=0.0, tmax=np.inf,
+                             expect_misses=True):
+    """Closest and any hit of ``accel`` agree with the float64 brute force; some rays
+    hit and (unless ``expect_misses`` is False) some miss."""
     o = np.asarray(origins, np.float32)
     d = np.asarray(directions, np.float32)
     rays = jc.Rays(o, d, tmin=tmin, tmax=tmax)
@@ -29,6 +35,8 @@ def _check_against_reference(accel, mesh, origins, directions, tmin=0.0, tmax=np
     hits = jc.closest_hit(accel, rays)
     t = np.asarray(hits.t)
     ref_hit = np.isfinite(ref_t)
+    assert ref_hit.any(), "no ray hits: nothing compared"
+    assert not expect_misses or not ref_hit.all(), "every ray hits: misses not compared"
     assert np.array_equal(np.asarray(hits.hit), ref_hit), "hit/miss differs from the reference"
     np.testing.assert_allclose(t[ref_hit], ref_t[ref_hit], rtol=REL, atol=0)
     assert np.array_equal(np.asarray(jc.any_hit(accel, rays)), ref_hit), "any_hit differs"
@@ -36,43 +44,41 @@ def _check_against_reference(accel, mesh, origins, directions, tmin=0.0, tmax=np
 
 
 @pytest.fixture(scope="module")
-def fandisk():
-    tm = load_trimesh("fandisk")
-    return _mesh(tm.vertices, tm.faces)
-
-
-@pytest.fixture(scope="module")
-def fandisk_rays(fandisk):
-    rng = np.random.default_rng(1)
-    return random_rays(rng, *fandisk.bounds(), N_RAYS, target_spread=0.15)
-
-
-@pytest.fixture(scope="module")
-def soup():
-    rng = np.random.default_rng(2)
-    v, f = random_soup(rng, 300)
-    return _mesh(v, f)
-
-
-@pytest.fixture(scope="module")
-def soup_rays(soup):
-    rng = np.random.default_rng(3)
-    return random_rays(rng, *soup.bounds(), N_RAYS)
+def small():
+    """A small closed mesh for the builds whose traversal is slow on big meshes (one
+    cell, one leaf) and for the deepest trees."""
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    mesh = jc.Mesh(np.asarray(tm.vertices, np.float32), tm.faces)
+    return mesh, random_rays(np.random.default_rng(9), *mesh.bounds(), N_SMALL * 4)
 
 
 # --- agreement ---------------------------------------------------------------------------
-@pytest.mark.parametrize("resolution", [None, 9, pytest.param(1, marks=pytest.mark.slow),
-                                        pytest.param((40, 17, 5), marks=pytest.mark.slow)])
+@pytest.mark.parametrize("resolution", [None, 9])
 def test_grid_fandisk(fandisk, fandisk_rays, resolution):
     grid = jc.Grid.build(fandisk, resolution=resolution)
     _check_against_reference(grid, fandisk, *fandisk_rays)
 
 
-@pytest.mark.parametrize("max_depth,leaf_size", [(None, 8), (3, 4), pytest.param(0, 8, marks=pytest.mark.slow),
-                                                  pytest.param(10, 1, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("max_depth,leaf_size", [(None, 8), (3, 4)])
 def test_octree_fandisk(fandisk, fandisk_rays, max_depth, leaf_size):
     octree = jc.Octree.build(fandisk, max_depth=max_depth, leaf_size=leaf_size)
     _check_against_reference(octree, fandisk, *fandisk_rays)
+
+
+@pytest.mark.parametrize("build", [
+    lambda m: jc.Grid.build(m, resolution=1),
+    lambda m: jc.Grid.build(m, resolution=(40, 17, 5)),
+    lambda m: jc.Octree.build(m, max_depth=0, leaf_size=8),
+    lambda m: jc.Octree.build(m, max_depth=10, leaf_size=1),
+], ids=["grid-one-cell", "grid-40x17x5", "octree-root-is-the-only-leaf", "octree-depth-10-leaf-size-1"])
+def test_boundary_builds_keep_every_hit(small, build):
+    """One cell holding everything, a flat non-cubic grid, a root that is its only leaf,
+    a deep tree of single-triangle leaves: traversal's corner cases, on a small mesh."""
+    mesh, rays = small
+    accel = build(mesh)
+    if isinstance(accel, jc.Octree):
+        assert (accel.stats["depth"] == 0) == (accel.stats["max_depth"] == 0)
+    _check_against_reference(accel, mesh, *rays)
 
 
 @pytest.mark.parametrize("build", [
@@ -119,7 +125,7 @@ def _trap_scene(resolution):
     return tris.reshape(-1, 3), np.arange(12).reshape(4, 3), c
 
 
-@pytest.mark.parametrize("resolution", [3, 4, 7, pytest.param(16, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("resolution", [3, 4, 7, 16])
 def test_voxel_membership_trap(resolution):
     v, f, c = _trap_scene(resolution)
     mesh = _mesh(v, f)
@@ -133,10 +139,11 @@ def test_voxel_membership_trap(resolution):
     o[:, 0] = np.linspace(-0.5, 0.9 / resolution, N_SMALL)
     o[:, 1:] = c
     d = np.tile([1.0, 0.0, 0.0], (N_SMALL, 1))
-    hits = _check_against_reference(grid, mesh, o, d)
+    hits = _check_against_reference(grid, mesh, o, d, expect_misses=False)
     assert np.all(np.asarray(hits.prim) == 1)
     octree = jc.Octree.build(mesh, max_depth=int(np.ceil(np.log2(resolution))), leaf_size=1)
-    assert np.all(np.asarray(_check_against_reference(octree, mesh, o, d).prim) == 1)
+    hits = _check_against_reference(octree, mesh, o, d, expect_misses=False)
+    assert np.all(np.asarray(hits.prim) == 1)
 
 
 def _cells_of(grid, tri):

@@ -141,10 +141,7 @@ def test_spawn_with_other_accelerators(kind, ico):
     o = rng.normal(size=(256, 3)) * 0.2  # inside the sphere
     d = rng.normal(size=(256, 3))
     rays = jc.Rays(o, d)
-    try:
-        hits = jc.closest_hit(accel, rays)
-    except AttributeError as e:  # an accelerator mid-way through a protocol change
-        pytest.skip(f"{kind} cannot run closest_hit here: {e}")
+    hits = jc.closest_hit(accel, rays)
     prim = np.asarray(hits.prim)
     assert np.all(prim >= 0)
     w, nrm = _directions(tm.faces, tm.vertices, prim, rng)
