@@ -46,3 +46,23 @@ def test_bad_arguments_exit_with_a_message(argv, capsys):
         main(argv)
     assert e.value.code == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_cli_renders_effects_and_prints_stats(tmp_path, capsys):
+    """``--light``, ``--ao``, ``--mirror``, ``--stats`` and ``--no-shadows`` on a small
+    mesh and image: every effect runs and is counted; without shadows none is traced."""
+    mesh = tmp_path / "box.obj"
+    trimesh.creation.box().export(mesh)
+    out = tmp_path / "r.png"
+    assert main(["render", str(mesh), "--width", "12", "--height", "8", "-o", str(out),
+                 "--light", "1", "2", "-3", "--ao", "2", "--mirror", "--stats"]) == 0
+    text = capsys.readouterr().out
+    assert np.asarray(Image.open(out)).shape == (8, 12, 3)
+    counts = {s.split()[0]: s.split()[1] for s in text.splitlines() if s.split()}
+    for effect in ("primary", "shadow", "ao", "reflection"):
+        assert effect in counts, text
+    assert counts["primary"] == "96" and counts["shadow"] != "0" and counts["reflection"] != "0", text
+    assert main(["render", str(mesh), "--width", "12", "--height", "8", "-o", str(out),
+                 "--no-shadows", "--stats"]) == 0
+    line = [s for s in capsys.readouterr().out.splitlines() if s.startswith("shadow")][0]
+    assert line.split()[1] == "0"

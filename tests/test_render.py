@@ -196,6 +196,53 @@ def test_mirror_shows_reflected_object(mirrored, shadowed, cam):
     assert (ground & (plain[..., 0] - plain[..., 2] > 0.05)).sum() == 0
 
 
+def test_lambert_falloff_and_shadow_pixels_equal_the_formula():
+    """Pixel values against the documented formula, to 1e-5: a big quad z = 0 facing
+    +z, a point light above it, a small occluder triangle under the light. A lit pixel
+    of the quad is ``a * (ambient + I * cos(theta) / r**2)`` (theta between the normal
+    and the direction to the light, r its distance), a shadowed one ``a * ambient``;
+    the hit points come from the camera's rays in float64."""
+    albedo, ambient, intensity = np.array([0.7, 0.5, 0.3]), 0.1, 5.0
+    light = np.array([0.3, -0.2, 2.0])
+    quad = trimesh.Trimesh([[-4, -4, 0], [4, -4, 0], [4, 4, 0], [-4, 4, 0]],
+                           [[0, 1, 2], [0, 2, 3]], process=False)
+    occluder = trimesh.Trimesh([[0.0, -0.5, 1.0], [0.8, -0.5, 1.0], [0.3, 0.3, 1.0]], [[0, 1, 2]],
+                               process=False)
+    scene = jc.Scene([quad, occluder], materials=[jc.Material(albedo), jc.Material((0.1, 0.9, 0.1))],
+                     lights=[jc.PointLight(light, intensity, shadows=True)], ambient=ambient)
+    cam = jc.Camera.look_at((1.5, 1.0, 3.0), (0.0, 0.0, 0.0), fov_deg=70.0, width=SIZE, height=SIZE)
+    out = jc.render(scene, cam)
+    rays = cam.rays()
+    o, d = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
+    t = -o[:, 2] / d[:, 2]
+    p = o + t[:, None] * d
+    on_quad = (t > 0) & np.all(np.abs(p[:, :2]) < 4, axis=1)
+    # Where the segment from p to the light crosses the occluder's plane z = 1, and that
+    # point's barycentrics in the occluder (clear of its edges by a margin).
+    q = p + ((1.0 - p[:, 2]) / (light[2] - p[:, 2]))[:, None] * (light - p)
+    a, b, c = np.asarray(occluder.vertices)[:, :2]
+    m = np.column_stack([b - a, c - a])
+    uv = np.linalg.solve(m, (q[:, :2] - a).T).T
+    bary = np.column_stack([1 - uv.sum(1), uv])
+    shadowed = np.all(bary > 0.02, axis=1)
+    lit = np.any(bary < -0.02, axis=1)
+    # Pixels that see the quad itself (not the occluder in front of it).
+    depth = np.asarray(out.depth).reshape(-1)
+    sees_quad = on_quad & np.isclose(depth, t, rtol=1e-5)
+    to_light = light - p
+    r2 = np.sum(to_light ** 2, axis=1)
+    cos = to_light[:, 2] / np.sqrt(r2)
+    want_lit = albedo * (ambient + intensity * cos / r2)[:, None]
+    image = np.asarray(out.image, np.float64).reshape(-1, 3)
+    lit_px, dark_px = sees_quad & lit, sees_quad & shadowed
+    assert lit_px.sum() >= 20 and dark_px.sum() >= 5, (lit_px.sum(), dark_px.sum())
+    np.testing.assert_allclose(image[lit_px], want_lit[lit_px], rtol=1e-5)
+    np.testing.assert_allclose(image[dark_px], np.broadcast_to(albedo * ambient, (dark_px.sum(), 3)),
+                               rtol=1e-5)
+    # the falloff shows: lit pixels differ from each other
+    assert np.ptp(image[lit_px][:, 0]) > 0.05
+
+
 # --- bad input ---------------------------------------------------------------------------
 def test_bad_input_names_the_argument(base):
     meshes = _meshes()
@@ -270,8 +317,7 @@ def test_gradients_match_finite_differences():
             np.testing.assert_allclose(float(analytic), float(fd), rtol=1e-5, err_msg=name)
 
 
-# --- slow: whole-program jit of a mirror scene, the command line -----------------------------
-@pytest.mark.slow
+# --- whole-program jit of a mirror scene -------------------------------------------------------
 def test_jitted_mirror_render_matches_eager(mirrored, cam):
     """Under jit the mirror batch is not compacted by count (capacity = every pixel);
     the image and the counts are the same."""
@@ -280,20 +326,3 @@ def test_jitted_mirror_render_matches_eager(mirrored, cam):
     np.testing.assert_allclose(jitted.image, eager.image, atol=1e-5)
     assert {k: int(v) for k, v in jitted.stats.rays.items()} == eager.stats.rays
     assert int(jitted.stats.slots["reflection"]) == SIZE * SIZE
-
-
-@pytest.mark.slow
-def test_cli_renders_effects_and_prints_stats(tmp_path, capsys):
-    from jaxcast.cli import main
-
-    out = tmp_path / "r.png"
-    assert main(["render", "--width", "32", "--height", "24", "-o", str(out), "--light", "1", "2",
-                 "-3", "--ao", "2", "--mirror", "--stats"]) == 0
-    text = capsys.readouterr().out
-    assert out.exists()
-    for effect in ("primary", "shadow", "ao", "reflection"):
-        assert effect in text
-    assert main(["render", "--width", "16", "--height", "16", "-o", str(out), "--no-shadows",
-                 "--stats"]) == 0
-    line = [s for s in capsys.readouterr().out.splitlines() if s.startswith("shadow")][0]
-    assert line.split()[1] == "0"
