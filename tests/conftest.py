@@ -1,6 +1,20 @@
-"""Shared fixtures. Compiles are the slow part of this suite on small machines, so
-meshes, accelerators and ray batches are built once per session and tests reuse the
-same shapes (a jitted query compiles once per accelerator layout and ray count)."""
+"""Shared fixtures, the accelerator registry, and the no-silent-skip rule.
+
+Compiles are the slow part of this suite on small machines, so meshes, accelerators and
+ray batches are built once per session and tests reuse the same shapes (a jitted query
+compiles once per accelerator layout and ray count). Every test module takes its meshes,
+rays and references from here and from :mod:`jaxcast.testing`; none defines its own.
+
+**Adding an accelerator** to the contract suite (``test_contract.py``) is one line in
+:data:`ACCELERATORS`: a name and a builder from a :class:`jaxcast.Mesh`. The contract
+then runs every query against the float64 reference on it, checks empty and one-ray
+batches, refit and gradients, and asks for a NumPy structural check of its build.
+
+**Skips.** A skipped test is a failure unless its reason starts with one of
+:data:`ALLOWED_SKIPS` (optional peers that are not installed). So a crash that a test
+turns into a skip, or a dependency missing from the ``test`` extra, cannot leave the
+suite green.
+"""
 
 from __future__ import annotations
 
@@ -9,9 +23,49 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import load_trimesh, random_rays, random_soup
+from jaxcast.testing import load_trimesh, random_rays, random_soup
 
 N_RAYS = 1024  # one ray count for most tests, so compiled programs are shared
+
+# name -> builder from a jc.Mesh. BSP casting is slow on big meshes: the contract runs
+# every accelerator on small meshes only.
+ACCELERATORS = [
+    ("bvh", lambda mesh: jc.BVH.build(mesh, leaf_size=4)),
+    ("brute", lambda mesh: jc.BruteForce.build(mesh)),
+    ("grid", lambda mesh: jc.Grid.build(mesh, resolution=None)),
+    ("octree", lambda mesh: jc.Octree.build(mesh, max_depth=None, leaf_size=8)),
+    ("bsp", lambda mesh: jc.BSP.build(np.asarray(mesh.vertices)[np.asarray(mesh.faces)])),
+]
+
+# Skip reasons that may pass: peers the suite compares with when they are installed,
+# outside the package's ``test`` extra. Anything else skipped fails the run.
+ALLOWED_SKIPS = (
+    "optional peer not installed:",
+    "could not import 'open3d'",
+)
+
+
+def _forbid_unexpected_skip(report) -> None:
+    if not report.skipped or hasattr(report, "wasxfail"):
+        return
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    reason = reason.removeprefix("Skipped: ")
+    if not reason.startswith(ALLOWED_SKIPS):
+        report.outcome = "failed"
+        report.longrepr = (f"unexpected skip: {reason!r}. A skip is allowed only for reasons "
+                           f"starting with one of {ALLOWED_SKIPS} (tests/conftest.py)")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _forbid_unexpected_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _forbid_unexpected_skip(outcome.get_result())
 
 
 @pytest.fixture(scope="session")
