@@ -82,13 +82,25 @@ def _ground_mask(out):
     return np.all(np.isclose(np.asarray(out.albedo), GROUND_ALBEDO), axis=-1)
 
 
+def _sub_jaxprs(value):
+    """Jaxprs held by an equation's parameter (jit, cond branches, loop bodies)."""
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _sub_jaxprs(v)
+    elif isinstance(value, jax.extend.core.ClosedJaxpr):
+        yield value.jaxpr
+    elif isinstance(value, jax.extend.core.Jaxpr):
+        yield value
+
+
 def _count_loops(jaxpr) -> int:
     """``while`` loops in a jaxpr, sub-jaxprs (jit, cond, loop bodies) included."""
     count = 0
     for eqn in jaxpr.eqns:
         count += eqn.primitive.name == "while"
-        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
-            count += _count_loops(sub)
+        for param in eqn.params.values():
+            for sub in _sub_jaxprs(param):
+                count += _count_loops(sub)
     return count
 
 
