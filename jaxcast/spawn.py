@@ -39,10 +39,8 @@ the meshes' concatenation); accelerators keep triangles in their own row order
 (:class:`~jaxcast.geometry.TriangleTable`), so the row is found by binary search of
 that index in ``accel.triangles.prim`` (sorted once per call; a
 permutation for BVH, BruteForce, Grid and Octree). A :class:`~jaxcast.BSP` splits
-triangles into fragments that share ``prim`` and whose ``u, v`` refer to the fragment,
-which ``prim`` does not identify: there the point is ``o + t d`` (step 1 of the
-fallback below) and the normal is the fragment's (the input triangle's plane); the
-offset is the larger of the two bounds.
+triangles into fragments that share ``prim``; any of them leads to the input triangle
+(:meth:`~jaxcast.accel.base.Accelerator.face_coords`), whose ``u, v`` hits report.
 
 Without ``accel`` (weaker fallback): no triangle is known, hence no normal. The point is
 ``p = o + t d``, and the origin moves *along the new direction* by
@@ -146,8 +144,7 @@ def _rows_of(prim_table: jax.Array, prim: jax.Array) -> tuple[jax.Array, jax.Arr
     return row, prim_table[row] == prim
 
 
-def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.Array,
-                point_from_ray: bool) -> Rays:
+def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.Array) -> Rays:
     coords_dtype = accel.triangles.coords.dtype if accel is not None else rays.origins.dtype
     dtype = jnp.result_type(rays.origins.dtype, coords_dtype)
     eps = float(jnp.finfo(dtype).eps)
@@ -172,18 +169,14 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
         moved = jax.lax.stop_gradient(p) + (jax.lax.stop_gradient(err_ray) / w_len)[:, None] * w_sg
         push = w_sg
     else:
-        coords = jax.lax.stop_gradient(accel.triangles.coords)
         face = accel.triangles.global_prim(hits.geom, hits.prim)
         row, found = _rows_of(accel.triangles.prim, jnp.where(hit, face, 0))
         hit = hit & found
-        tri = accel.triangles.coords.astype(dtype)[jnp.where(hit, row, 0)]
+        tri = accel.face_coords(jnp.where(hit, row, 0)).astype(dtype)
         v0, v1, v2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
-        if point_from_ray:
-            p = p_ray
-        else:
-            p = (1 - u - v)[:, None] * v0 + u[:, None] * v1 + v[:, None] * v2
+        p = (1 - u - v)[:, None] * v0 + u[:, None] * v1 + v[:, None] * v2
         p_sg = jax.lax.stop_gradient(p)
-        tri_sg = coords.astype(dtype)[jnp.where(hit, row, 0)]
+        tri_sg = jax.lax.stop_gradient(tri)
         s0, s1, s2 = tri_sg[:, 0:3], tri_sg[:, 3:6], tri_sg[:, 6:9]
         n, degenerate = unit_normal(face_normal(s0, s1, s2))
         # A zero-area triangle has no normal (and is never hit by the kernels; it can be
@@ -194,8 +187,6 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
         m = jnp.maximum(jnp.maximum(_max_abs(s0), _max_abs(s1)),
                         jnp.maximum(_max_abs(s2), _max_abs(p_sg)))
         delta = SPAWN_ULPS * eps * m
-        if point_from_ray:
-            delta = jnp.maximum(delta, jax.lax.stop_gradient(err_ray))
         side = jnp.sum(n * jax.lax.stop_gradient(w), axis=-1)
         n = jnp.where((side < 0)[:, None], -n, n)
         moved = p_sg + delta[:, None] * n
@@ -213,7 +204,7 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
     return unchecked_rays(origins, w, tmin_out, tmax_out)
 
 
-_spawn_jit = jax.jit(_spawn_impl, static_argnames=("point_from_ray",))
+_spawn_jit = jax.jit(_spawn_impl)
 
 
 def spawn(rays: Rays, hits: Hits, directions: Any, accel: Any = None, *,
@@ -253,8 +244,4 @@ def spawn(rays: Rays, hits: Hits, directions: Any, accel: Any = None, *,
     directions, tmax = _check(rays, hits, directions, accel, tmax)
     if rays.count == 0:
         return rays
-    from .accel import BSP
-
-    point_from_ray = isinstance(accel, BSP)
-    return _spawn_jit(accel, rays, hits, jnp.asarray(directions), jnp.asarray(tmax),
-                      point_from_ray=point_from_ray)
+    return _spawn_jit(accel, rays, hits, jnp.asarray(directions), jnp.asarray(tmax))

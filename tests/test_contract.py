@@ -287,8 +287,10 @@ def test_one_ray_batch_equals_the_same_ray_in_a_batch(accel_name, query):
         for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(full)):
             a, b = np.asarray(a), np.asarray(b)[sel]
             if query == "all_hits" and a.dtype.kind == "f":
-                # all_hits' t, u, v may differ in the last bit between batch shapes
-                np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+                # all_hits re-evaluates N * k slots, which XLA fuses differently per
+                # batch shape (multiply-add contraction): t, u, v may differ by a few
+                # ulps of the products they are differences of.
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
             else:
                 np.testing.assert_array_equal(a, b)
 

@@ -99,6 +99,12 @@ class Accelerator:
         compiled programs) and drop what traversal does not read."""
         return self
 
+    def face_coords(self, rows: jax.Array) -> jax.Array:
+        """``rows.shape + (9,)`` coordinates of the input face that triangle-table rows
+        ``rows`` belong to, from which hits are re-evaluated: the rows themselves, except
+        where a structure splits faces into pieces (the BSP's fragments)."""
+        return self.triangles.coords[rows]
+
     def refit(self, vertices: Any) -> "Accelerator":
         """The same structure over moved vertices ``(V, 3)``; jittable, differentiable."""
         raise NotImplementedError(f"{type(self).__name__} cannot be refit; build it again")

@@ -333,6 +333,7 @@ class BSP(Accelerator):
 
     fragments: jax.Array
     source: jax.Array
+    polygons: jax.Array
     fragment_node: jax.Array
     fragment_flipped: jax.Array
     node_plane: jax.Array
@@ -395,6 +396,7 @@ class BSP(Accelerator):
         obj = cls(
             fragments=jnp.asarray(host["fragments"], dtype),
             source=i32(host["source"]),
+            polygons=jnp.asarray(polys, dtype),
             fragment_node=i32(host["fragment_node"]),
             fragment_flipped=jnp.asarray(host["fragment_flipped"]),
             node_plane=jnp.asarray(host["node_plane"], dtype),
@@ -439,6 +441,11 @@ class BSP(Accelerator):
         if self.dim != 3:
             raise ValueError("BSP ray casting needs a 3D tree of triangles; this tree holds 2D segments")
         return TriangleTable(coords=self.fragments.reshape(-1, 9), prim=self.source)
+
+    def face_coords(self, rows: jax.Array) -> jax.Array:
+        """The input triangle of each fragment row, so that hits report barycentrics of
+        the input face (a fragment lies in its input triangle's plane)."""
+        return self.polygons.reshape(self.polygons.shape[0], -1)[self.source[rows]]
 
     @property
     def nbytes(self) -> int:

@@ -42,7 +42,7 @@ def _hits_of_rows(accel, rays, t_found, row, prim_of_row=None) -> Hits:
     hit = row >= 0
     safe = jnp.where(hit, row, 0).reshape(-1)
     k = row.size // max(rays.count, 1)
-    coords = accel.triangles.coords.astype(dtype)[safe]
+    coords = accel.face_coords(safe).astype(dtype)
     origins = jnp.repeat(rays.origins.astype(dtype), k, axis=0)
     directions = jnp.repeat(rays.directions.astype(dtype), k, axis=0)
     t, u, v = smooth_hit(coords, origins, directions, hit.reshape(-1), t_found.reshape(-1))
