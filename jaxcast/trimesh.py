@@ -1,12 +1,22 @@
 """A drop-in ray engine for trimesh, backed by jaxcast's BVH::
 
     import trimesh
-    from jaxcast.trimesh import RayMeshIntersector
+    import jaxcast.trimesh
 
+    jaxcast.trimesh.install()               # every mesh created from now on uses jaxcast
     mesh = trimesh.load("bunny.obj")
-    mesh.ray = RayMeshIntersector(mesh)
     index_tri = mesh.ray.intersects_first(origins, directions)
     inside = mesh.contains(points)          # trimesh routes this to mesh.ray
+
+    mesh.ray = jaxcast.trimesh.RayMeshIntersector(mesh)   # or one mesh at a time
+
+:func:`install` hooks the one place trimesh picks an engine (``Trimesh.__init__``,
+for every ``Trimesh``: loaded, created, primitives such as ``trimesh.primitives.Box``,
+copies, ``mesh.bounding_box``, scenes' meshes). Meshes that exist already keep their
+engine, and ``trimesh.ray.ray_triangle.RayMeshIntersector`` and
+``trimesh.ray.ray_pyembree.RayMeshIntersector`` stay trimesh's own when named
+directly. :func:`uninstall` restores trimesh's choice; ``with installed(): ...`` does
+both.
 
 Same constructor, methods, arguments, defaults and return types as trimesh's
 ``trimesh.ray.ray_pyembree.RayMeshIntersector`` (and, where they agree, its
@@ -39,16 +49,20 @@ Rays with a zero direction hit nothing (as with both trimesh engines); NaN or in
 origins, directions or points, and mismatched shapes, raise ``ValueError`` naming the
 argument.
 
-The BVH is built on first use and cached on the intersector; the cache is keyed on the
-mesh's content hash (``mesh.__hash__``, as trimesh's own engines do), so editing the
-mesh's vertices or faces rebuilds it. Rays are traced in chunks of at most
+The constructor only stores the mesh, as trimesh's own engines do: trimesh builds its
+engine inside ``Trimesh.__init__``, before a primitive has vertices. The BVH is built
+on first use and cached on the intersector; the cache is keyed on the mesh's content
+hash (``mesh.__hash__``, as trimesh's own engines do), so editing the mesh's vertices
+or faces (or a primitive's parameters) rebuilds it. Rays are traced in chunks of at most
 :data:`CHUNK` and padded to one of :data:`BUCKETS` sizes, so calls with different ray
 counts reuse a handful of compiled programs and memory stays bounded.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import contextlib
+import types
+from typing import Any, Iterator
 
 import jax.numpy as jnp
 import numpy as np
@@ -59,7 +73,8 @@ from .accel import BVH
 from .geometry import Mesh, float_dtype
 from .rays import unchecked_rays
 
-__all__ = ["RayMeshIntersector", "BUCKETS", "CHUNK"]
+__all__ = ["RayMeshIntersector", "install", "uninstall", "installed", "is_installed", "BUCKETS",
+           "CHUNK"]
 
 #: Padded ray counts; a call traces ``ceil(n / CHUNK)`` chunks, each padded to the
 #: smallest bucket that holds it.
@@ -104,11 +119,18 @@ class RayMeshIntersector:
     """
 
     def __init__(self, mesh: Any, scale_to_box: bool = True):
-        if not hasattr(mesh, "vertices") or not hasattr(mesh, "faces"):
+        # Look at the mesh's type only: trimesh calls this from ``Trimesh.__init__``,
+        # where reading ``mesh.vertices`` of a primitive would build it too early.
+        if not all(hasattr(type(mesh), k) or k in getattr(mesh, "__dict__", {})
+                   for k in ("vertices", "faces")):
             raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
         self.mesh = mesh
         self._scale_to_box = bool(scale_to_box)
-        self._cache = caching.Cache(id_function=self.mesh.__hash__)
+        self._cache = caching.Cache(id_function=self._mesh_id)
+
+    def _mesh_id(self):
+        """The cache key: the mesh's content hash (read at each query, never before)."""
+        return self.mesh.__hash__()
 
     # --- cached acceleration structure ---------------------------------------------
     @caching.cache_decorator
@@ -326,13 +348,73 @@ class RayMeshIntersector:
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._cache = caching.Cache(id_function=self.mesh.__hash__)
+        self._cache = caching.Cache(id_function=self._mesh_id)
 
     def __copy__(self, *args):
         return RayMeshIntersector(self.mesh, scale_to_box=self._scale_to_box)
 
     def __deepcopy__(self, *args):
         return self.__copy__()
+
+
+# --- making jaxcast trimesh's engine -------------------------------------------------
+class _RayModuleView(types.ModuleType):
+    """What ``trimesh.base`` sees as ``trimesh.ray`` while jaxcast is installed.
+
+    ``Trimesh.__init__`` picks ``ray.ray_pyembree.RayMeshIntersector`` when
+    ``ray.has_embree`` and its ``use_embree`` argument allow, else
+    ``ray.ray_triangle.RayMeshIntersector``: both name this engine here. Any other
+    name is the real module's.
+    """
+
+    def __init__(self, original: types.ModuleType):
+        super().__init__(original.__name__)
+        self._original = original
+        self.has_embree = True
+        self.ray_pyembree = self.ray_triangle = types.SimpleNamespace(
+            RayMeshIntersector=RayMeshIntersector)
+
+    def __getattr__(self, name: str):
+        return getattr(self._original, name)
+
+
+def is_installed() -> bool:
+    """Whether :func:`install` is in effect."""
+    import trimesh.base
+
+    return isinstance(trimesh.base.ray, _RayModuleView)
+
+
+def install() -> None:
+    """Make :class:`RayMeshIntersector` the engine of every ``trimesh.Trimesh`` created
+    from now on (``mesh.ray``, and so ``mesh.contains`` and the rest of trimesh that
+    casts rays). Calling it again does nothing; :func:`uninstall` undoes it."""
+    import trimesh.base
+
+    if not is_installed():
+        trimesh.base.ray = _RayModuleView(trimesh.base.ray)
+
+
+def uninstall() -> None:
+    """Give trimesh back its own choice of engine for meshes created from now on
+    (meshes created meanwhile keep jaxcast's). Does nothing when not installed."""
+    import trimesh.base
+
+    if is_installed():
+        trimesh.base.ray = trimesh.base.ray._original
+
+
+@contextlib.contextmanager
+def installed() -> Iterator[None]:
+    """``with installed(): ...``: :func:`install` inside the block; afterwards, trimesh's
+    choice as it was before the block."""
+    was = is_installed()
+    install()
+    try:
+        yield
+    finally:
+        if not was:
+            uninstall()
 
 
 def _closest(bvh, rays):
