@@ -357,3 +357,192 @@ def test_module_does_not_shadow_trimesh():
     assert importlib.import_module("trimesh") is trimesh
     assert trimesh.__file__ != ours_module.__file__
     assert hasattr(trimesh, "Trimesh")
+
+
+# --- jaxcast as trimesh's engine: install(), primitives, copies, pickles, edits -------
+# Meshes here share face counts with the fixtures above where they can (Sphere with the
+# icosphere, Cylinder with the cylinder, Box with the box), so their BVHs have the same
+# shapes and reuse the compiled programs; every call traces at most 256 rays.
+
+
+def numpy_engine(mesh):
+    """trimesh's numpy engine on a new mesh of the same vertices and faces: none of the
+    mesh's caches (an unpickled mesh's cached R-tree answers no query in trimesh)."""
+    return NumpyEngine(trimesh.Trimesh(np.array(mesh.vertices), np.array(mesh.faces), process=False))
+
+
+def assert_matches_numpy_engine(mesh, seed, n=96):
+    """``mesh.ray`` (jaxcast) against a fresh trimesh numpy engine on the same mesh:
+    which rays hit, and every crossing's distance (the numpy engine's duplicates at
+    edges merged)."""
+    assert isinstance(mesh.ray, RayMeshIntersector)
+    origins, directions = random_rays(mesh, n, seed=seed)
+    _, ray, loc = mesh.ray.intersects_id(origins, directions, multiple_hits=True, return_locations=True)
+    _, ray_r, loc_r = numpy_engine(mesh).intersects_id(origins, directions, multiple_hits=True,
+                                                       return_locations=True)
+    assert ray.size > n // 4
+    ours_t = per_ray_distances(origins, directions, ray, loc, n)
+    ref_t = per_ray_distances(origins, directions, ray_r, loc_r, n, merge=1e-9 * mesh.scale)
+    for i in range(n):
+        assert ours_t[i].size == ref_t[i].size, f"ray {i}: {ours_t[i]} vs {ref_t[i]}"
+        np.testing.assert_allclose(ours_t[i], ref_t[i], rtol=1e-5, atol=1e-6 * mesh.scale)
+
+
+def assert_contains_matches_numpy_engine(mesh, seed, n=200):
+    """``mesh.contains`` (routed to jaxcast) against the numpy engine, on random points
+    in the bounding box not within ``1e-3 * scale`` of the surface (closest points by
+    trimesh's R-tree query, which casts no rays)."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(*(mesh.bounds + [[-0.1], [0.1]] * mesh.extents), size=(n, 3))
+    _, distance, _ = trimesh.proximity.closest_point(mesh, points)
+    points = points[distance > 1e-3 * mesh.scale]
+    expected = numpy_engine(mesh).contains_points(points)
+    assert 0 < expected.sum() < expected.size
+    np.testing.assert_array_equal(mesh.contains(points), expected)
+
+
+PRIMITIVES = {
+    "Box": lambda: trimesh.primitives.Box(extents=(1.0, 2.0, 0.5)),
+    "Sphere": lambda: trimesh.primitives.Sphere(radius=0.7, subdivisions=2),
+    "Cylinder": lambda: trimesh.primitives.Cylinder(radius=0.5, height=2.0, sections=16),
+    "Capsule": lambda: trimesh.primitives.Capsule(radius=0.5, height=2.0, sections=8),
+}
+
+
+def test_install_makes_jaxcast_the_engine_of_new_meshes():
+    from trimesh.ray import ray_triangle
+
+    import jaxcast.trimesh as jt
+
+    default = type(trimesh.creation.box().ray)
+    assert not jt.is_installed() and default is not RayMeshIntersector
+    before = trimesh.creation.box()
+    with jt.installed():
+        assert jt.is_installed()
+        jt.install()  # a second call changes nothing
+        made = [trimesh.creation.box(), trimesh.creation.box(use_embree=False),
+                trimesh.creation.icosphere(), trimesh.Trimesh(), before.copy(),
+                *[make() for make in PRIMITIVES.values()]]
+        for mesh in made:
+            assert type(mesh.ray) is RayMeshIntersector and mesh.ray.mesh is mesh
+        assert type(before.ray) is default  # meshes made before keep their engine
+        # Named directly, trimesh's engines are still trimesh's.
+        assert ray_triangle.RayMeshIntersector is NumpyEngine
+        assert type(NumpyEngine(before)) is NumpyEngine
+        with jt.installed():  # nested: leaves it installed
+            pass
+        assert jt.is_installed()
+    assert not jt.is_installed()
+    assert type(trimesh.creation.box().ray) is default
+    assert all(type(mesh.ray) is RayMeshIntersector for mesh in made)
+    jt.uninstall()  # when not installed: nothing to do
+    jt.install()
+    try:
+        assert type(trimesh.primitives.Box().ray) is RayMeshIntersector
+    finally:
+        jt.uninstall()
+    assert type(trimesh.primitives.Box().ray) is default
+
+
+@pytest.fixture(scope="module")
+def installed_primitives():
+    import jaxcast.trimesh as jt
+
+    with jt.installed():
+        return {name: make() for name, make in PRIMITIVES.items()}
+
+
+@pytest.mark.parametrize("name", list(PRIMITIVES))
+def test_primitives_match_numpy_engine(installed_primitives, name):
+    """trimesh builds a primitive's engine before the primitive has vertices: jaxcast's
+    engine reads the mesh only at its first query."""
+    mesh = installed_primitives[name]
+    assert_matches_numpy_engine(mesh, seed=10)
+    assert_contains_matches_numpy_engine(mesh, seed=11)
+
+
+def test_bounding_box_copy_and_scene_use_jaxcast():
+    import jaxcast.trimesh as jt
+
+    with jt.installed():
+        sphere = trimesh.creation.icosphere(subdivisions=2)
+        sphere.apply_translation([0.3, -0.2, 0.1])
+        box = sphere.bounding_box  # a Box primitive, built lazily
+        copy = sphere.copy()
+        scene = trimesh.Scene({"sphere": sphere,
+                               "cylinder": trimesh.creation.cylinder(radius=0.5, height=2.0,
+                                                                     sections=16)})
+        scene.graph.update("cylinder", matrix=trimesh.transformations.translation_matrix([2.5, 0, 0]))
+        combined = scene.to_mesh()
+    assert type(box).__name__ == "Box"
+    np.testing.assert_allclose(box.bounds, sphere.bounds)
+    assert_matches_numpy_engine(box, seed=12)
+    assert copy.ray is not sphere.ray and copy.ray.mesh is copy
+    assert_matches_numpy_engine(copy, seed=13)
+    for mesh in scene.geometry.values():
+        assert isinstance(mesh.ray, RayMeshIntersector) and mesh.ray.mesh is mesh
+    assert len(combined.faces) == 320 + 64
+    assert_matches_numpy_engine(combined, seed=14)
+    # A camera's rays through the scene, as in trimesh's ray-tracing example.
+    scene.set_camera(resolution=(12, 8), fov=(60, 45))  # frames the whole scene
+    origins, directions, _ = scene.camera_rays()
+    first = combined.ray.intersects_first(origins, directions)
+    reference = numpy_engine(combined).intersects_first(origins, directions)
+    assert (first >= 0).sum() > 10
+    np.testing.assert_array_equal(first >= 0, reference >= 0)
+
+
+def test_pickled_meshes_keep_a_working_engine():
+    import pickle
+
+    import jaxcast.trimesh as jt
+
+    with jt.installed():
+        box = trimesh.primitives.Box(extents=(1.0, 2.0, 0.5))
+        sphere = trimesh.creation.icosphere(subdivisions=2)
+    fresh = pickle.loads(pickle.dumps(box))  # before any query: nothing built yet
+    assert type(fresh).__name__ == "Box" and fresh.ray.mesh is fresh
+    assert_matches_numpy_engine(fresh, seed=15)
+    assert_matches_numpy_engine(sphere, seed=16)  # builds and caches the BVH
+    restored = pickle.loads(pickle.dumps(sphere))
+    assert restored.ray.mesh is restored and "_accel" not in restored.ray._cache.cache
+    assert_matches_numpy_engine(restored, seed=16)
+
+
+def test_results_follow_mesh_edits():
+    """Edits after the first query: moved vertices, removed faces, flipped faces, a
+    primitive's new parameters; each checked against a numpy engine on the edited mesh."""
+    import jaxcast.trimesh as jt
+
+    with jt.installed():
+        sphere = trimesh.creation.icosphere(subdivisions=2)
+        box = trimesh.primitives.Box(extents=(1.0, 2.0, 0.5))
+    assert_matches_numpy_engine(sphere, seed=17)
+    engine = sphere.ray
+    sphere.apply_translation([0.5, 0.0, -0.25])
+    sphere.apply_scale(1.5)
+    assert sphere.ray is engine
+    assert_matches_numpy_engine(sphere, seed=17)
+    assert_contains_matches_numpy_engine(sphere, seed=18)
+    sphere.vertices = sphere.vertices * [1.0, 0.5, 1.0]  # assign new vertices
+    assert_matches_numpy_engine(sphere, seed=19)
+    # Faces removed (an open mesh): rays through the hole cross once fewer.
+    keep = sphere.triangles_center[:, 2] < sphere.centroid[2] + 0.5
+    sphere.update_faces(keep)
+    assert len(sphere.faces) < 320
+    assert_matches_numpy_engine(sphere, seed=20)
+    # Faces replaced by themselves reversed: same crossings, flipped normals.
+    o, d = np.array([[0.5, 0.0, -5.0]]), np.array([[0.0, 0.0, 1.0]])
+    tri, _ = sphere.ray.intersects_id(o, d, multiple_hits=False)
+    np.testing.assert_array_less(sphere.face_normals[tri, 2], 0.0)
+    sphere.faces = sphere.faces[:, ::-1]
+    tri2, _ = sphere.ray.intersects_id(o, d, multiple_hits=False)
+    np.testing.assert_array_less(0.0, sphere.face_normals[tri2, 2])
+    assert_matches_numpy_engine(sphere, seed=20)
+    # A primitive whose parameters change rebuilds its mesh, and jaxcast follows.
+    assert_matches_numpy_engine(box, seed=21)
+    box.primitive.extents = (2.0, 0.5, 1.0)
+    box.primitive.transform = trimesh.transformations.rotation_matrix(0.3, [1, 1, 0])
+    np.testing.assert_allclose(box.volume, 1.0)
+    assert_matches_numpy_engine(box, seed=21)
+    assert_contains_matches_numpy_engine(box, seed=22)
