@@ -28,15 +28,20 @@ def _check(accel: Any, hits: Any) -> None:
         raise ValueError(f"hits must be a jaxcast.Hits, got {type(hits).__name__}")
 
 
+def _face_count(accel: Any) -> int:
+    count = int(accel.triangles.prim.shape[0])
+    info = getattr(accel, "info", None)
+    if info is not None:  # a BSP may hold fewer fragments than input faces
+        count = max(count, int(dict(info.details).get("inputs", 0)))
+    return count
+
+
 def face_rows(accel: Any) -> jax.Array:
     """``(F,)`` int32: the row of ``accel.triangles`` holding each face of the (concatenated)
     input mesh. For a :class:`~jaxcast.BSP`, whose fragments share their input face, one
     of that face's fragments (they lie in its plane)."""
     prim = accel.triangles.prim
-    count = int(prim.shape[0])
-    info = getattr(accel, "info", None)
-    if info is not None:  # a BSP may hold fewer fragments than input faces
-        count = max(count, int(dict(info.details).get("inputs", 0)))
+    count = _face_count(accel)
     rows = jnp.arange(prim.shape[0], dtype=jnp.int32)
     # Rows of padding (prim = -1) are dropped.
     return jnp.zeros((count,), jnp.int32).at[prim].set(rows, mode="drop")
@@ -57,7 +62,11 @@ def hit_normals(accel: Any, hits: Hits, rows: jax.Array | None = None) -> jax.Ar
     :func:`face_rows` (saves an ``O(F)`` scatter per call).
     """
     _check(accel, hits)
-    rows = face_rows(accel) if rows is None else rows
+    return _hit_normals(accel, hits, face_rows(accel) if rows is None else rows)
+
+
+@jax.jit
+def _hit_normals(accel: Any, hits: Hits, rows: jax.Array) -> jax.Array:
     hit = hits.prim >= 0
     face = accel.triangles.global_prim(hits.geom, hits.prim)
     coords = accel.triangles.coords[rows[jnp.where(hit, face, 0)]]
@@ -115,11 +124,15 @@ def shading_normals(accel: Any, hits: Hits, meshes: Any) -> jax.Array:
     if corners is None:
         return hit_normals(accel, hits)
     faces = sum(m.num_faces for m in meshes)
-    if len(face_rows(accel)) < faces or (accel.triangles.geom_offsets is not None
+    if _face_count(accel) < faces or (accel.triangles.geom_offsets is not None
                                          and accel.triangles.geom_offsets.shape[0] != len(meshes) + 1):
         raise ValueError("meshes must be the mesh or the list the accelerator was built from")
-    face = accel.triangles.global_prim(hits.geom, hits.prim)
-    smooth = interpolate_corners(corners, hits, face)
-    flat = hit_normals(accel, hits)
     has = jnp.asarray([m.vertex_normals is not None for m in meshes])
+    return _shading_normals(accel, hits, corners, has, face_rows(accel))
+
+
+@jax.jit
+def _shading_normals(accel, hits, corners, has, rows):
+    smooth = interpolate_corners(corners, hits, accel.triangles.global_prim(hits.geom, hits.prim))
+    flat = _hit_normals(accel, hits, rows)
     return jnp.where(has[jnp.maximum(hits.geom, 0)][..., None], smooth, flat)

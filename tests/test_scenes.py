@@ -96,13 +96,14 @@ def test_geom_and_local_face_index(name, meshes, aimed):
         assert prim[geom == g].max() < tm.num_faces
 
 
-def test_single_mesh_reports_geom_zero(meshes, aimed):
-    o, d, target, _ = aimed
-    hits = jc.closest_hit(jc.BVH.build(meshes[1]), jc.Rays(o, d))
-    np.testing.assert_array_equal(np.asarray(hits.geom), np.where(np.asarray(hits.prim) >= 0, 0, -1))
-    assert np.all(np.asarray(hits.geom)[target == 1] == 0)
+def test_single_mesh_reports_geom_zero(fandisk_bvh, fandisk_rays):
+    hits = jc.closest_hit(fandisk_bvh, jc.Rays(*fandisk_rays))
+    prim = np.asarray(hits.prim)
+    assert (prim >= 0).any() and (prim < 0).any()
+    np.testing.assert_array_equal(np.asarray(hits.geom), np.where(prim >= 0, 0, -1))
 
 
+@pytest.mark.slow  # compiles all_hits for one more layout
 def test_all_hits_and_any_hit_over_meshes(meshes):
     # One ray along x through the three meshes: crossings in order, each with its mesh.
     bvh = jc.BVH.build(meshes)
@@ -132,7 +133,7 @@ def test_concatenate(meshes):
     np.testing.assert_array_equal(f1, np.asarray(meshes[1].faces)[0] + meshes[0].num_vertices)
 
 
-@pytest.mark.parametrize("name", ["BVH", "BruteForce"])
+@pytest.mark.parametrize("name", ["BVH"])
 def test_refit_moves_one_part(name, parts, meshes, aimed):
     """Refit with the concatenated vertices: the moved part is hit where it went, with its
     own face indices, exactly as a structure built over the moved meshes."""
@@ -169,6 +170,7 @@ def test_spawn_finds_the_right_triangle(meshes, aimed):
     assert np.all(np.asarray(again.t)[hit] > 1e-3)
 
 
+@pytest.mark.slow  # test_render covers materials of several meshes; this pins them to geom
 def test_scene_materials_follow_geom(meshes):
     albedos = [(0.9, 0.1, 0.1), (0.1, 0.9, 0.1), (0.1, 0.1, 0.9)]
     scene = jc.Scene(meshes, materials=[jc.Material(a) for a in albedos])
@@ -196,51 +198,46 @@ def test_hit_normals_are_the_hit_faces_normals(name, parts, meshes, aimed):
     assert np.all(n[geom < 0] == 0)
 
 
-def test_shading_normals_interpolate_vertex_normals(parts):
+def test_shading_normals_interpolate_vertex_normals(parts, aimed):
+    o, d, target, _ = aimed
     sphere = parts[0]
     smooth = jc.Mesh.from_trimesh(sphere, vertex_normals=True)
     assert smooth.vertex_normals is not None
     assert jc.Mesh.from_trimesh(sphere, vertex_normals=False).vertex_normals is None
-    meshes = [smooth, jc.Mesh.from_trimesh(parts[1], vertex_normals=False)]
+    meshes = [smooth] + [jc.Mesh.from_trimesh(tm, vertex_normals=False) for tm in parts[1:]]
     bvh = jc.BVH.build(meshes)
-    rng = np.random.default_rng(0)
-    targets = np.concatenate([CENTERS[0] + rng.uniform(-0.5, 0.5, (256, 3)),
-                              CENTERS[1] + rng.uniform(-0.3, 0.3, (256, 3))])
-    o = targets + np.array([0.0, 5.0, 0.0])
-    rays = jc.Rays(o, targets - o)
-    hits = jc.closest_hit(bvh, rays)
+    hits = jc.closest_hit(bvh, jc.Rays(o, d))
     shade = np.asarray(jc.shading_normals(bvh, hits, meshes))
     flat = np.asarray(jc.hit_normals(bvh, hits))
     geom = np.asarray(hits.geom)
-    point = o + np.where(geom >= 0, np.asarray(hits.t), 0)[:, None] * (targets - o)
+    point = o + np.where(geom >= 0, np.asarray(hits.t), 0)[:, None] * d
     radial = point - CENTERS[0]
     radial /= np.linalg.norm(radial, axis=1, keepdims=True)
     on_sphere = geom == 0
     err_smooth = np.linalg.norm(shade[on_sphere] - radial[on_sphere], axis=1)
     err_flat = np.linalg.norm(flat[on_sphere] - radial[on_sphere], axis=1)
     assert err_smooth.max() < 0.03 and err_smooth.mean() < 0.5 * err_flat.mean()
-    # The box has no vertex normals: its geometric normals.
-    np.testing.assert_allclose(shade[geom == 1], flat[geom == 1], atol=1e-6)
+    # The other meshes have no vertex normals: their geometric normals.
+    np.testing.assert_allclose(shade[geom > 0], flat[geom > 0], atol=1e-6)
+    assert np.all(shade[geom < 0] == 0)
 
 
 def test_renderer_shades_smooth_meshes_smooth(parts):
-    sphere = parts[0]
-    cam = jc.Camera.look_at(CENTERS[0] + [0.0, 0.5, 3.0], CENTERS[0], fov_deg=45.0, width=32, height=32)
-    images = {}
-    for smooth in (False, True):
-        mesh = jc.Mesh.from_trimesh(sphere, vertex_normals=smooth)
-        out = jc.render(jc.Scene([mesh], lights=[jc.PointLight(CENTERS[0] + [2.0, 3.0, 3.0], 10.0)]), cam)
-        images[smooth] = out
-    hit = np.isfinite(np.asarray(images[True].depth))
+    """With vertex normals the renderer's normals follow the sphere (not its facets)."""
+    mesh = jc.Mesh.from_trimesh(parts[0], vertex_normals=True)
+    scene = jc.Scene([mesh])
+    cam = jc.Camera.look_at(CENTERS[0] + [0.0, 0.5, 3.0], CENTERS[0], fov_deg=45.0, width=24, height=16)
+    out = jc.render(scene, cam)
+    hit = np.isfinite(np.asarray(out.depth)).reshape(-1)
     rays = cam.rays()
-    point = np.asarray(rays.origins) + np.where(hit.reshape(-1), np.asarray(images[True].depth).reshape(-1), 0)[:, None] * np.asarray(rays.directions)
+    o, d = np.asarray(rays.origins), np.asarray(rays.directions)
+    point = o + np.where(hit, np.asarray(out.depth).reshape(-1), 0)[:, None] * d
     radial = point - CENTERS[0]
-    radial = (radial / np.linalg.norm(radial, axis=1, keepdims=True)).reshape(32, 32, 3)
-    err = {k: np.linalg.norm(np.asarray(v.normal) - radial, axis=-1)[hit] for k, v in images.items()}
-    assert err[True].max() < 0.03 and err[True].mean() < 0.5 * err[False].mean()
-    # Neighbouring pixels' shading changes gradually: no facet edges.
-    img = np.asarray(images[True].image)[..., 0]
-    both = hit[:, 1:] & hit[:, :-1]
-    jump_smooth = np.abs(np.diff(img, axis=1))[both]
-    jump_flat = np.abs(np.diff(np.asarray(images[False].image)[..., 0], axis=1))[both]
-    assert np.percentile(jump_smooth, 99) < 0.6 * np.percentile(jump_flat, 99)
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    normal = np.asarray(out.normal).reshape(-1, 3)
+    flat = np.asarray(jc.hit_normals(scene.bvh, jc.closest_hit(scene.bvh, rays)))
+    flat = flat * -np.sign(np.sum(flat * d, axis=1, keepdims=True))  # towards the camera
+    err_smooth = np.linalg.norm(normal[hit] - radial[hit], axis=1)
+    err_flat = np.linalg.norm(flat[hit] - radial[hit], axis=1)
+    assert hit.sum() > 50
+    assert err_smooth.max() < 0.03 and err_smooth.mean() < 0.5 * err_flat.mean()

@@ -99,8 +99,8 @@ def test_look_at_under_vmap_jit_and_grad(floor_bvh):
     def depth(eye, tgt):
         return jnp.sum(jc.closest_hit(floor_bvh, jc.Camera.look_at(eye, tgt, width=8, height=8).rays()).t)
 
-    jitted = jax.jit(depth)(eyes[0], target)
-    np.testing.assert_allclose(float(jitted), float(jnp.sum(hits.t[0])), rtol=1e-6)
+    depth_jit = jax.jit(depth)  # one compile, reused for the finite differences
+    np.testing.assert_allclose(float(depth_jit(eyes[0], target)), float(jnp.sum(hits.t[0])), rtol=1e-6)
     g_eye, g_target = jax.grad(depth, argnums=(0, 1))(eyes[0], target)
     for g, x, which in ((g_eye, eyes[0], 0), (g_target, target, 1)):
         assert bool(jnp.all(jnp.isfinite(g)))
@@ -109,7 +109,7 @@ def test_look_at_under_vmap_jit_and_grad(floor_bvh):
             args_p = [eyes[0], target]
             args_m = [eyes[0], target]
             args_p[which], args_m[which] = x + step, x - step
-            fd = (depth(*args_p) - depth(*args_m)) / 2e-2
+            fd = (depth_jit(*args_p) - depth_jit(*args_m)) / 2e-2
             np.testing.assert_allclose(float(g[axis]), float(fd), rtol=2e-2, atol=2e-2)
 
 
@@ -122,6 +122,7 @@ def test_from_intrinsics_is_differentiable(floor_bvh):
         return jnp.sum(jc.closest_hit(floor_bvh, jc.Camera.from_intrinsics(k, ext, 8, 6).rays()).t)
 
     gk, ge = jax.grad(depth, argnums=(0, 1))(jnp.asarray(K), jnp.asarray(e))
+    depth = jax.jit(depth)
     assert bool(jnp.all(jnp.isfinite(gk))) and bool(jnp.all(jnp.isfinite(ge)))
     for g, which, index in ((gk, 0, (0, 0)), (gk, 0, (1, 2)), (ge, 1, (2, 3))):
         base = [jnp.asarray(K), jnp.asarray(e)]
