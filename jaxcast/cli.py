@@ -107,9 +107,9 @@ def render(args: argparse.Namespace) -> int:
     from PIL import Image
 
     import jaxcast as jc
-    from jaxcast.rays import unchecked_rays
+    from jaxcast.rays import EMPTY_TMAX, EMPTY_TMIN, unchecked_rays
     from jaxcast.renderer.effects import EFFECTS, render_rays
-    from jaxcast.renderer.shading import to_uint8
+    from jaxcast.renderer.shading import depth_colors, normal_colors, to_uint8
 
     _enable_compilation_cache()
     path = args.mesh or jc.geometry.default_scene_path()
@@ -126,7 +126,7 @@ def render(args: argparse.Namespace) -> int:
     scene = jc.Scene(meshes, materials=materials, leaf_size=args.leaf_size,
                      lights=_lights(args, mesh, cam) if shaded else (),
                      ambient_occlusion=args.ao if shaded else None,
-                     ambient=0.15 if shaded else None)
+                     ambient=0.15 if shaded else None, kernel=args.kernel)
     build_s = time.perf_counter() - t0
     rays = cam.rays()
     n = rays.count
@@ -149,7 +149,7 @@ def render(args: argparse.Namespace) -> int:
         if k < tile:  # pad the last tile: same shape, no recompile
             o = jnp.concatenate([o, jnp.broadcast_to(o[:1], (tile - k, 3))])
             d = jnp.concatenate([d, jnp.broadcast_to(d[:1], (tile - k, 3))])
-        batch = unchecked_rays(o, d, jnp.where(live, 0.0, 1.0), jnp.where(live, jnp.inf, 0.0))
+        batch = unchecked_rays(o, d, jnp.where(live, 0.0, EMPTY_TMIN), jnp.where(live, jnp.inf, EMPTY_TMAX))
         color, depth, normal, _, stats = render_rays(scene, batch, profile=args.stats)
         jax.block_until_ready(color)
         parts.append((color[:k], depth[:k], normal[:k]))
@@ -164,13 +164,9 @@ def render(args: argparse.Namespace) -> int:
     color, depth, normal = (jnp.concatenate(x) for x in zip(*parts))
     hit = jnp.isfinite(depth)
     if args.mode == "normals":
-        color = jnp.where(hit[:, None], 0.5 + 0.5 * normal, scene.background)
+        color = normal_colors(normal, hit, scene.background)
     elif args.mode == "depth":
-        t = jnp.where(hit, depth, jnp.nan)
-        lo, hi = jnp.nanmin(t), jnp.nanmax(t)
-        x = jnp.clip((t - lo) / jnp.maximum(hi - lo, 1e-30), 0, 1)
-        color = jnp.where(hit[:, None], jnp.repeat((1 - 0.85 * x)[:, None], 3, axis=1),
-                          scene.background)
+        color = depth_colors(depth, hit, scene.background)
     image = to_uint8(np.asarray(color).reshape(args.height, args.width, 3))
     out_dir = os.path.dirname(os.path.abspath(args.output))
     os.makedirs(out_dir, exist_ok=True)

@@ -229,11 +229,11 @@ QUERIES = {
 EMPTY = {
     "closest_hit": (lambda a, r, p: jc.closest_hit(a, r),
                     dict(t=((0,), "float32"), prim=((0,), "int32"), u=((0,), "float32"),
-                         v=((0,), "float32"))),
+                         v=((0,), "float32"), geom=((0,), "int32"))),
     "any_hit": (lambda a, r, p: dict(hit=jc.any_hit(a, r)), dict(hit=((0,), "bool"))),
     "all_hits": (lambda a, r, p: jc.all_hits(a, r, max_hits=3),
                  dict(t=((0, 3), "float32"), prim=((0, 3), "int32"), u=((0, 3), "float32"),
-                      v=((0, 3), "float32"))),
+                      v=((0, 3), "float32"), geom=((0, 3), "int32"))),
     "count_hits": (lambda a, r, p: dict(count=jc.count_hits(a, r)), dict(count=((0,), "int32"))),
     "contains": (lambda a, r, p: dict(inside=jc.contains(a, p)), dict(inside=((0,), "bool"))),
 }
@@ -465,7 +465,7 @@ def check_grid_structure(grid, v, f):
 
 
 def check_octree_structure(octree, v, f):
-    from jaxcast.accel.octree import EMPTY
+    from jaxcast.accel.stack import NO_NODE
 
     tris = v[f]
     cube = np.asarray(octree.node_cube, np.float64)
@@ -488,7 +488,7 @@ def check_octree_structure(octree, v, f):
             for o in range(8):
                 lo = cube[node, :3] + octants[o] * half
                 code = children[node, o]
-                if code == EMPTY:
+                if code == NO_NODE:
                     absent_lo.append(lo)
                     absent_size.append(half)
                 elif code < 0:

@@ -221,7 +221,7 @@ def _shadow(scene: Scene, rays: Rays, hits: Hits, surface: Surface, light_index:
     to_light = jax.lax.stop_gradient(light.position.astype(surface.point.dtype) - surface.point)
     shadow_rays = spawn(rays, hits, jnp.where(surface.hit[:, None], to_light, 1), scene.bvh,
                         tmax=SHADOW_TMAX)
-    return ~any_hit(scene.bvh, shadow_rays)
+    return ~any_hit(scene.bvh, shadow_rays, scene.kernel)
 
 
 def _frames(n: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -251,7 +251,7 @@ def _ambient_occlusion(scene: Scene, rays: Rays, hits: Hits, surface: Surface) -
     rep = lambda x: jnp.repeat(x, samples, axis=0)  # noqa: E731
     ao_rays = spawn(jax.tree_util.tree_map(rep, rays), jax.tree_util.tree_map(rep, hits), dirs,
                     scene.bvh, tmax=scene.ao_distance)
-    blocked = any_hit(scene.bvh, ao_rays).reshape(k, samples)
+    blocked = any_hit(scene.bvh, ao_rays, scene.kernel).reshape(k, samples)
     return 1 - jnp.mean(blocked.astype(n.dtype), axis=-1)
 
 
@@ -287,7 +287,7 @@ def _reflect(scene: Scene, rays: Rays, hits: Hits, surface: Surface, index: jax.
     reflected = d - 2 * jnp.sum(d * n, axis=-1, keepdims=True) * n
     reflected = jnp.where(valid[:, None], reflected, 1)
     new_rays = spawn(sub_rays, sub_hits, reflected, scene.bvh)
-    return new_rays, closest_hit(scene.bvh, new_rays)
+    return new_rays, closest_hit(scene.bvh, new_rays, scene.kernel)
 
 
 def _mirror_capacity(mask: jax.Array, mirror_capacity: int | None) -> int | None:
@@ -380,7 +380,7 @@ def render_rays(scene: Scene, rays: Rays, *, profile: bool = False,
     rec = _Recorder(profile)
     out: list = []
     with rec.timed("primary", out):
-        hits = closest_hit(scene.bvh, rays)
+        hits = closest_hit(scene.bvh, rays, scene.kernel)
         out.append(hits)
     rec.count("primary", rays.count, rays.count)
     color, surface = _shade(scene, rays, hits, scene.max_bounces, True, rec, mirror_capacity)

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..accel.base import check_int
+from ..kernels import check_kernel
 from .._pytree import pytree_dataclass, replace, static_field
 from ..accel.bvh import BVH
 from ..geometry import Mesh, float_dtype
@@ -184,7 +186,9 @@ class Scene:
         diagonal.
       max_bounces: reflection depth for mirror materials (static), >= 1.
       leaf_size: leaf size of the BVH built over all meshes.
-      ao_seed: seed of the (fixed, reproducible) AO sample pattern.
+      ao_seed: seed of the (fixed, reproducible) AO sample pattern, >= 0.
+      kernel: the ray/triangle test of every ray the scene traces, ``"watertight"``
+        (default) or ``"moller"`` (see :mod:`jaxcast.kernels`).
 
     Raises ``ValueError`` naming the argument for a materials count that does not match
     the meshes, bad lights or materials, a bad number of AO samples and bad
@@ -198,7 +202,7 @@ class Scene:
     every corner) or ``None`` when no mesh has them (flat shading), ``lights``,
     ``background``, ``ambient``,
     ``ao_distance``. Static: ``ambient_occlusion``, ``max_bounces``, ``ao_seed``,
-    ``vertex_counts`` (vertices per mesh, for :meth:`refit`).
+    ``vertex_counts`` (vertices per mesh, for :meth:`refit`), ``kernel``.
     """
 
     bvh: BVH
@@ -213,12 +217,13 @@ class Scene:
     max_bounces: int = static_field()
     ao_seed: int = static_field()
     vertex_counts: tuple = static_field()
+    kernel: str = static_field()
 
     def __init__(self, meshes: Any, materials: Sequence[Material] | None = None,
                  lights: Sequence[PointLight] = (), ambient_occlusion: int | None = None,
                  background: Any = DEFAULT_BACKGROUND, ambient: Any = None,
                  ao_distance: Any = None, max_bounces: int = 1, leaf_size: int = 4,
-                 ao_seed: int = 0):
+                 ao_seed: int = 0, kernel: str = "watertight"):
         if isinstance(meshes, Mesh) or (hasattr(meshes, "vertices") and hasattr(meshes, "faces")):
             meshes = [meshes]
         meshes = [_as_mesh(i, m) for i, m in enumerate(meshes)]
@@ -227,10 +232,9 @@ class Scene:
         materials = _check_materials(materials, len(meshes))
         lights = _check_lights(lights)
         samples = _check_samples(ambient_occlusion)
-        if isinstance(max_bounces, bool) or not isinstance(max_bounces, (int, np.integer)) or max_bounces < 1:
-            raise ValueError(f"max_bounces must be a positive integer, got {max_bounces!r}")
-        if not isinstance(ao_seed, (int, np.integer)):
-            raise ValueError(f"ao_seed must be an integer, got {ao_seed!r}")
+        max_bounces = check_int("max_bounces", max_bounces, 1)
+        ao_seed = check_int("ao_seed", ao_seed, 0)
+        check_kernel(kernel)
         background = _vector("background", background, 3)
         if ambient is not None:
             ambient = _vector("ambient", ambient, None)
@@ -254,6 +258,7 @@ class Scene:
             materials=materials, lights=lights, background=background, ambient=ambient,
             ao_distance=ao_distance, ambient_occlusion=samples, max_bounces=int(max_bounces),
             ao_seed=int(ao_seed), vertex_counts=tuple(m.num_vertices for m in meshes),
+            kernel=kernel,
         ).items():
             object.__setattr__(self, k, v)
 
