@@ -13,6 +13,7 @@ from .accel import BSP, BVH, painter_order, BruteForce, Grid, Octree
 from .geometry import Mesh, load
 from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containment, contains,
                     count_hits)
+from .query import ClosestPoint, closest_point, distance, signed_distance
 from .rays import Camera, Rays
 from .relative import Frame
 from .spawn import spawn
@@ -22,4 +23,5 @@ __version__ = "0.1.0"
 
 __all__ = ["Mesh", "load", "Rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
-           "PointLight", "render", "__version__"]
+           "PointLight", "render", "ClosestPoint", "closest_point", "distance", "signed_distance",
+           "__version__"]

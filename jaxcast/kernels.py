@@ -45,7 +45,8 @@ import numpy as np
 from ._pytree import pytree_dataclass
 
 __all__ = ["KERNELS", "RayLanes", "prepare_lanes", "ray_box", "intersect", "gamma", "widen_boxes",
-           "check_kernel"]
+           "check_kernel", "PointLanes", "point_box_distance2", "closest_point_on_triangle",
+           "closest_point_smooth", "FEATURE_FACE", "FEATURE_EDGES", "FEATURE_VERTICES"]
 
 KERNELS = ("watertight", "moller")
 
@@ -249,3 +250,168 @@ def widen_boxes(lo, hi, xp=jnp):
     lo = xp.minimum(xp.nextafter(lo, xp.full_like(lo, -xp.inf)), lo - tiny)
     hi = xp.maximum(xp.nextafter(hi, xp.full_like(hi, xp.inf)), hi + tiny)
     return lo, hi
+
+
+# --- points ---------------------------------------------------------------------------
+# Closest-point queries run through the same lane pool as rays; a lane holds one query
+# point (and the largest squared distance still of interest, for padding lanes -1).
+
+#: Nearest-feature codes of :func:`closest_point_on_triangle`: the face's interior,
+#: edge k (from vertex k to vertex k+1 mod 3), vertex k.
+FEATURE_FACE = 0
+FEATURE_EDGES = (1, 2, 3)
+FEATURE_VERTICES = (4, 5, 6)
+
+
+@pytree_dataclass
+class PointLanes:
+    """Per-point constants: the point ``px, py, pz`` and ``max_d2``, the largest squared
+    distance of interest (``-1``: a lane with nothing to do)."""
+
+    px: jax.Array
+    py: jax.Array
+    pz: jax.Array
+    max_d2: jax.Array
+
+
+def point_box_distance2(p: PointLanes, lo_x, lo_y, lo_z, hi_x, hi_y, hi_z) -> jax.Array:
+    """Squared distance from each lane's point to one box per lane (0 inside; NaN for a
+    NaN point or box, which fails every ``<=`` test)."""
+    dx = jnp.maximum(jnp.maximum(lo_x - p.px, p.px - hi_x), 0)
+    dy = jnp.maximum(jnp.maximum(lo_y - p.py, p.py - hi_y), 0)
+    dz = jnp.maximum(jnp.maximum(lo_z - p.pz, p.pz - hi_z), 0)
+    return dx * dx + dy * dy + dz * dz
+
+
+def _safe_ratio(num, den):
+    """``num / den`` clamped to [0, 1]; 0 where ``den`` is 0 (a zero-length edge)."""
+    ok = den > 0
+    return jnp.where(ok, jnp.clip(num / jnp.where(ok, den, 1), 0, 1), 0)
+
+
+def closest_point_on_triangle(p: PointLanes, coords: jax.Array, row: jax.Array):
+    """Closest point of triangle ``row`` of ``coords`` to each lane's point.
+
+    The nearest feature (face interior, edge or vertex: the Voronoi regions of
+    Ericson, Real-Time Collision Detection, 5.1.5) is found in coordinates relative to
+    the query point, so the result is as accurate far from the origin as near it:
+    the point's projection onto the plane where it falls inside the triangle, else
+    the nearest of the three edges, each a segment projection clamped to its end
+    points (a vertex where it clamps). The boundary branch is exact for every
+    degenerate triangle as well: zero area, colinear or repeated vertices give their
+    true nearest point, and no division by a zero length or area is taken, so
+    nothing is NaN unless the point is.
+
+    Returns ``(d2, u, v, feature, rx, ry, rz)``: squared distance, barycentrics of the
+    closest point ``q = (1-u-v) v0 + u v1 + v v2``, the feature code
+    (:data:`FEATURE_FACE`, :data:`FEATURE_EDGES`, :data:`FEATURE_VERTICES`) and
+    ``q - point``. The traversal keeps only ``d2``; XLA drops the rest there.
+    """
+    rows = coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+    v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = (rows[..., k] for k in range(9))
+    # Vertices relative to the point; edges from the coordinates themselves.
+    a = (v0x - p.px, v0y - p.py, v0z - p.pz)
+    b = (v1x - p.px, v1y - p.py, v1z - p.pz)
+    c = (v2x - p.px, v2y - p.py, v2z - p.pz)
+    e0 = (v1x - v0x, v1y - v0y, v1z - v0z)  # v0 -> v1
+    e1 = (v2x - v1x, v2y - v1y, v2z - v1z)  # v1 -> v2
+    e2 = (v0x - v2x, v0y - v2y, v0z - v2z)  # v2 -> v0
+
+    def dot(x, y):
+        return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+    def on_edge(s, e):
+        t = _safe_ratio(-dot(s, e), dot(e, e))
+        r = (s[0] + t * e[0], s[1] + t * e[1], s[2] + t * e[2])
+        return t, r, dot(r, r)
+
+    t0, r0, d0 = on_edge(a, e0)
+    t1, r1, d1 = on_edge(b, e1)
+    t2, r2, d2_ = on_edge(c, e2)
+    # Nearest edge (ties to the lower index: vertex k is then reached from edge k).
+    pick1 = d1 < d0
+    best_d = jnp.minimum(d0, d1)
+    pick2 = d2_ < best_d
+    best_d = jnp.minimum(best_d, d2_)
+    k = jnp.where(pick2, 2, jnp.where(pick1, 1, 0))
+    t = jnp.where(pick2, t2, jnp.where(pick1, t1, t0))
+    rx = jnp.where(pick2, r2[0], jnp.where(pick1, r1[0], r0[0]))
+    ry = jnp.where(pick2, r2[1], jnp.where(pick1, r1[1], r0[1]))
+    rz = jnp.where(pick2, r2[2], jnp.where(pick1, r1[2], r0[2]))
+    # Edge k runs from vertex k to vertex k+1: barycentrics (weights of v1, v2).
+    u = jnp.where(k == 0, t, jnp.where(k == 1, 1 - t, 0))
+    v = jnp.where(k == 0, 0, jnp.where(k == 1, t, 1 - t))
+    feature = jnp.where(t <= 0, 4 + k, jnp.where(t >= 1, 4 + (k + 1) % 3, 1 + k))
+
+    # The face: the point's projection, where it falls inside a triangle of nonzero area.
+    # Barycentrics of the projection from the Gram system of the edges at v0.
+    f = (-e2[0], -e2[1], -e2[2])  # v0 -> v2
+    nx = e0[1] * f[2] - e0[2] * f[1]
+    ny = e0[2] * f[0] - e0[0] * f[2]
+    nz = e0[0] * f[1] - e0[1] * f[0]
+    nn = nx * nx + ny * ny + nz * nz
+    g00, g01, g11 = dot(e0, e0), dot(e0, f), dot(f, f)
+    h0, h1 = -dot(a, e0), -dot(a, f)
+    area = nn > 0
+    inv = 1 / jnp.where(area, nn, 1)
+    fu = (g11 * h0 - g01 * h1) * inv
+    fv = (g00 * h1 - g01 * h0) * inv
+    na = nx * a[0] + ny * a[1] + nz * a[2]
+    s = na * inv
+    fd = na * s  # (n . a)^2 / |n|^2
+    inside = area & (fu >= 0) & (fv >= 0) & (fu + fv <= 1) & (fd <= best_d)
+    d2 = jnp.where(inside, fd, best_d)
+    u = jnp.where(inside, fu, u)
+    v = jnp.where(inside, fv, v)
+    feature = jnp.where(inside, FEATURE_FACE, feature).astype(jnp.int32)
+    rx = jnp.where(inside, nx * s, rx)
+    ry = jnp.where(inside, ny * s, ry)
+    rz = jnp.where(inside, nz * s, rz)
+    return d2, u, v, feature, rx, ry, rz
+
+
+def closest_point_smooth(points: jax.Array, tri: jax.Array, feature: jax.Array):
+    """The adjoint side of :func:`closest_point_on_triangle`: the closest point on the
+    known ``feature`` of each triangle, as a smooth function of ``points (N, 3)`` and
+    the triangles' vertices ``tri (N, 9)``, for gradients.
+
+    Returns ``(r, u, v)``: ``r = q - point`` ``(N, 3)`` and the barycentrics of ``q``.
+    """
+    v0, v1, v2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
+    verts = (v0, v1, v2)
+    rel = tuple(x - points for x in verts)
+
+    def dot(x, y):
+        return jnp.sum(x * y, axis=-1)
+
+    # Face: r = n (n . a) / |n|^2.
+    n = jnp.cross(v1 - v0, v2 - v0)
+    nn = dot(n, n)
+    ok = nn > 0
+    s = dot(n, rel[0]) / jnp.where(ok, nn, 1)
+    r_face = n * s[:, None]
+    w = rel[0] + (-r_face)  # v0 - q, in the plane
+    e0, f = v1 - v0, v2 - v0
+    g00, g01, g11 = dot(e0, e0), dot(e0, f), dot(f, f)
+    h0, h1 = -dot(w, e0), -dot(w, f)
+    den = g00 * g11 - g01 * g01
+    den = jnp.where(den > 0, den, 1)
+    fu = (g11 * h0 - g01 * h1) / den
+    fv = (g00 * h1 - g01 * h0) / den
+    r, u, v = r_face, fu, fv
+    for k in range(3):
+        s0, e = rel[k], verts[(k + 1) % 3] - verts[k]
+        ee = dot(e, e)
+        t = -dot(s0, e) / jnp.where(ee > 0, ee, 1)
+        r_edge = s0 + t[:, None] * e
+        eu = (t, 1 - t, jnp.zeros_like(t))[k]
+        ev = (jnp.zeros_like(t), t, 1 - t)[k]
+        on = feature == FEATURE_EDGES[k]
+        r = jnp.where(on[:, None], r_edge, r)
+        u, v = jnp.where(on, eu, u), jnp.where(on, ev, v)
+    for k in range(3):
+        on = feature == FEATURE_VERTICES[k]
+        r = jnp.where(on[:, None], rel[k], r)
+        u = jnp.where(on, float(k == 1), u)
+        v = jnp.where(on, float(k == 2), v)
+    return r, u, v

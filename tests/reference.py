@@ -114,3 +114,105 @@ def inside_points(tm: trimesh.Trimesh, n: int, rng, oversample: int = 4) -> np.n
                 break
         votes.append(count % 2 == 1)
     return pts[np.all(votes, axis=0)][:n]
+
+
+def _closest_on_segments(p, a, b):
+    """Closest points on segments ``a-b`` to ``p`` (broadcast ``(..., 3)``), float64."""
+    e = b - a
+    ee = np.einsum("...k,...k->...", e, e)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(ee > 0, np.einsum("...k,...k->...", p - a, e) / np.where(ee > 0, ee, 1), 0)
+    t = np.clip(t, 0, 1)
+    return a + t[..., None] * e
+
+
+def closest_point_triangles(p, a, b, c):
+    """Closest point on triangles ``a, b, c`` to ``p``, all ``(..., 3)`` broadcast,
+    float64: Ericson's Voronoi-region algorithm (Real-Time Collision Detection 5.1.5)
+    for triangles of nonzero area, the nearest of the three edges for degenerate ones."""
+    p, a, b, c = (np.asarray(x, np.float64) for x in (p, a, b, c))
+    p, a, b, c = np.broadcast_arrays(p, a, b, c)
+    dot = lambda x, y: np.einsum("...k,...k->...", x, y)  # noqa: E731
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    bp = p - b
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    cp = p - c
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    vc = d1 * d4 - d3 * d2
+    vb = d5 * d2 - d1 * d6
+    va = d3 * d6 - d5 * d4
+    q = np.empty_like(p)
+    done = np.zeros(p.shape[:-1], bool)
+
+    def put(mask, value):
+        nonlocal done
+        m = mask & ~done
+        q[m] = np.broadcast_to(value, q.shape)[m]
+        done |= m
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        area = np.linalg.norm(np.cross(ab, ac), axis=-1)
+        scale = np.maximum(np.maximum(dot(ab, ab), dot(ac, ac)), dot(c - b, c - b))
+        degenerate = area <= 1e-12 * scale
+        if degenerate.any():
+            cands = [_closest_on_segments(p, a, b), _closest_on_segments(p, b, c),
+                     _closest_on_segments(p, c, a)]
+            dists = np.stack([np.linalg.norm(x - p, axis=-1) for x in cands])
+            pick = np.argmin(dists, axis=0)
+            seg = np.choose(pick[..., None], cands)
+            put(degenerate, seg)
+        put((d1 <= 0) & (d2 <= 0), a)
+        put((d3 >= 0) & (d4 <= d3), b)
+        put((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + (d1 / (d1 - d3))[..., None] * ab)
+        put((d6 >= 0) & (d5 <= d6), c)
+        put((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + (d2 / (d2 - d6))[..., None] * ac)
+        put((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+            b + ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[..., None] * (c - b))
+        denom = 1 / (va + vb + vc)
+        put(np.ones_like(done), a + (vb * denom)[..., None] * ab + (vc * denom)[..., None] * ac)
+    return q
+
+
+def closest_point(vertices, faces, points, chunk=64):
+    """Closest point on the mesh to every point, float64 brute force.
+
+    Returns ``(point (N, 3), distance (N,), face (N,))``: of faces at equal distance,
+    the lowest index."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    pts = np.asarray(points, np.float64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    n = pts.shape[0]
+    best_q = np.zeros((n, 3))
+    best_d = np.full(n, np.inf)
+    best_f = np.full(n, -1, np.int64)
+    for s in range(0, n, chunk):
+        p = pts[s:s + chunk, None, :]
+        q = closest_point_triangles(p, a[None], b[None], c[None])
+        d = np.linalg.norm(q - p, axis=-1)
+        k = np.argmin(d, axis=1)
+        rows = np.arange(k.size)
+        best_q[s:s + chunk] = q[rows, k]
+        best_d[s:s + chunk] = d[rows, k]
+        best_f[s:s + chunk] = k
+    return best_q, best_d, best_f
+
+
+def winding_number(vertices, faces, points, chunk=256):
+    """Generalized winding number of the mesh at each point (van Oosterom and
+    Strackee's solid angle), float64: 1 inside a closed, outward-oriented mesh, 0
+    outside."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    pts = np.asarray(points, np.float64)
+    out = np.zeros(pts.shape[0])
+    for s in range(0, pts.shape[0], chunk):
+        p = pts[s:s + chunk, None, :]
+        a, b, c = v[f[:, 0]][None] - p, v[f[:, 1]][None] - p, v[f[:, 2]][None] - p
+        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+        det = np.einsum("...k,...k->...", a, np.cross(b, c))
+        dot = lambda x, y: np.einsum("...k,...k->...", x, y)  # noqa: E731
+        den = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb
+        out[s:s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
+    return out

@@ -17,10 +17,12 @@ import jax
 import jax.numpy as jnp
 
 from .. import kernels
+from .._pytree import pytree_dataclass
 from ..geometry import TriangleTable
 
 __all__ = ["Accelerator", "is_accelerator", "Accumulator", "BuildInfo", "test_triangles",
-           "triangle_distance", "gather_rows", "select_lanes", "array_bytes"]
+           "triangle_distance", "gather_rows", "select_lanes", "array_bytes", "PointTraversal",
+           "point_triangle_distance2", "POINT_ACCELERATORS"]
 
 
 def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -98,6 +100,17 @@ class Accelerator:
         """The same structure over moved vertices ``(V, 3)``; jittable, differentiable."""
         raise NotImplementedError(f"{type(self).__name__} cannot be refit; build it again")
 
+    def point_traversal(self) -> "PointTraversal":
+        """The traversal of point queries (closest point), over the same arrays: a
+        :class:`PointTraversal`. Structures that support it define
+        ``point_traversal_init/step/active/restart`` (same contract as the ray methods,
+        over :class:`~jaxcast.kernels.PointLanes`)."""
+        if not hasattr(self, "point_traversal_step"):
+            raise ValueError(
+                f"point queries support {', '.join(POINT_ACCELERATORS)}; "
+                f"got {type(self).__name__}: build a jc.BVH for them")
+        return PointTraversal(self)
+
     @property
     def nbytes(self) -> int:
         """Bytes of the arrays traversal reads."""
@@ -165,3 +178,41 @@ def array_bytes(tree: Any) -> int:
     """Bytes held by the arrays of a pytree."""
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree)
                    if hasattr(x, "dtype")))
+
+
+#: Accelerators with a point traversal (closest point, distance, signed distance).
+POINT_ACCELERATORS = ("BVH", "BruteForce")
+
+
+@pytree_dataclass
+class PointTraversal:
+    """An accelerator's point traversal behind the four ``traversal_*`` methods the
+    driver (:func:`jaxcast.query.driver.trace`) calls, so point queries run through the
+    same lane pool as rays."""
+
+    accel: Any
+
+    @property
+    def triangles(self) -> TriangleTable:
+        return self.accel.triangles
+
+    def traversal_init(self, lanes):
+        return self.accel.point_traversal_init(lanes)
+
+    def traversal_step(self, state, lanes, acc, acc_state, kernel):
+        return self.accel.point_traversal_step(state, lanes, acc, acc_state)
+
+    def traversal_active(self, state):
+        return self.accel.point_traversal_active(state)
+
+    def traversal_restart(self, state, mask, lanes):
+        return self.accel.point_traversal_restart(state, mask, lanes)
+
+
+def point_triangle_distance2(table: TriangleTable, lanes: kernels.PointLanes, row: jax.Array,
+                             valid: jax.Array, limit: jax.Array) -> jax.Array:
+    """Squared distance from each lane's point to triangle-table row ``row``; ``inf``
+    where ``valid`` is False or beyond ``limit`` (one ``inf``-coded value, as
+    :func:`triangle_distance`). ``row`` must be in range everywhere."""
+    d2 = kernels.closest_point_on_triangle(lanes, table.coords, row)[0]
+    return jnp.where(valid & (d2 <= limit), d2, jnp.inf)

@@ -13,7 +13,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, test_triangles
+from .base import Accelerator, BuildInfo, array_bytes, point_triangle_distance2, test_triangles
 
 __all__ = ["BruteForce"]
 
@@ -78,3 +78,23 @@ class BruteForce(Accelerator):
                                        acc, acc_state, kernel)
         row = jnp.where(acc.done(acc_state), n, row + self.per_step)
         return dict(row=row), acc_state
+
+    # --- point traversal (closest point): the same sweep over all rows ---------------
+    def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:
+        return dict(row=jnp.zeros(lanes.px.shape, jnp.int32))
+
+    def point_traversal_active(self, st: dict) -> jax.Array:
+        return st["row"] < self.triangles.size
+
+    def point_traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.PointLanes) -> dict:
+        return dict(row=jnp.where(mask, 0, st["row"]))
+
+    def point_traversal_step(self, st, lanes, acc, acc_state):
+        row = st["row"]
+        n = self.triangles.size
+        for k in range(self.per_step):
+            r = row + k
+            d2 = point_triangle_distance2(self.triangles, lanes, jnp.minimum(r, n - 1), r < n,
+                                          acc.limit(acc_state, lanes))
+            acc_state = acc.update(acc_state, d2 < jnp.inf, d2, jnp.minimum(r, n - 1))
+        return dict(row=row + self.per_step), acc_state

@@ -35,7 +35,8 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, gather_rows, triangle_distance
+from .base import (Accelerator, BuildInfo, array_bytes, gather_rows, point_triangle_distance2,
+                   triangle_distance)
 
 __all__ = ["BVH"]
 
@@ -533,6 +534,73 @@ class BVH(Accelerator):
         return dict(node=node, near0=jnp.where(h0, n0, jnp.inf), near1=jnp.where(h1, n1, jnp.inf),
                     tested=is_internal, stack=stack, sp=sp, queue=queue, tri_t=tri_t,
                     tri_row=tri_row), acc_state
+
+    # --- point traversal (closest point) --------------------------------------------
+    # The ray traversal's state and loop structure, with the point-box squared distance
+    # for the slab test and the point-triangle squared distance for the ray kernel:
+    # nearest child first, the far one pushed, both pruned against the best squared
+    # distance so far (the accumulator's limit). near0/near1 hold the children's
+    # squared distances (inf: pruned), tri_t the last triangle's squared distance.
+    def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:
+        p = lanes.px.shape
+        zero = jnp.zeros(p, jnp.int32)
+        return dict(node=zero, near0=jnp.full(p, jnp.inf, lanes.px.dtype),
+                    near1=jnp.full(p, jnp.inf, lanes.px.dtype), tested=jnp.zeros(p, bool),
+                    stack=jnp.zeros(p + (self.stack_size,), jnp.int32), sp=zero, queue=zero,
+                    tri_t=jnp.full(p, jnp.inf, lanes.px.dtype), tri_row=zero)
+
+    def point_traversal_active(self, st: dict) -> jax.Array:
+        return self.traversal_active(st)
+
+    def point_traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.PointLanes) -> dict:
+        return self.traversal_restart(st, mask, lanes)
+
+    def point_traversal_step(self, st: dict, lanes: kernels.PointLanes, acc, acc_state):
+        """One iteration of the point traversal (see :meth:`traversal_step`, whose
+        structure it follows)."""
+        node, stack, sp = st["node"], st["stack"], st["sp"]
+        queue = st["queue"]
+        acc_state = acc.update(acc_state, st["tri_t"] < jnp.inf, st["tri_t"], st["tri_row"])
+        limit = acc.limit(acc_state, lanes)
+
+        pending = (queue & _QUEUE_COUNT) != 0
+        tri_row = jnp.minimum(queue >> _QUEUE_BITS, self.triangles.size - 1)
+        tri_t = point_triangle_distance2(self.triangles, lanes, tri_row, pending, limit)
+        queue = jnp.where(pending, queue + _QUEUE_COUNT, queue)
+        queue_free = (queue & _QUEUE_COUNT) == 0
+
+        is_internal = (node >= 0) & (node != _EMPTY)
+        decide = is_internal & st["tested"]
+        near0, near1 = st["near0"], st["near1"]
+        hit0 = near0 < jnp.inf
+        hit1 = near1 < jnp.inf
+        kids = gather_rows(self.node_children, jnp.where(is_internal, node, 0))
+        first_is_1 = hit1 & (~hit0 | (near1 < near0))
+        first = jnp.where(first_is_1, kids[..., 1], kids[..., 0])
+        second = jnp.where(first_is_1, kids[..., 0], kids[..., 1])
+        push = decide & hit0 & hit1
+        cur = jnp.where(decide & (hit0 | hit1), first, node)
+        load = (cur < 0) & queue_free
+        code = -1 - cur
+        start = code >> _LEAF_SHIFT
+        queue = jnp.where(load, (start << _QUEUE_BITS) | ((code & (MAX_LEAF_SIZE - 1)) + 1), queue)
+        pop = (decide & ~(hit0 | hit1)) | load
+        swap = push & pop
+        push, pop = push & ~swap, pop & ~swap
+        stack = _put_along_last(stack, jnp.where(push, sp, self.stack_size), second)
+        lane = jnp.arange(sp.shape[0], dtype=jnp.uint32)
+        top = stack.at[lane, jnp.maximum(sp - 1, 0).astype(jnp.uint32)].get(mode="promise_in_bounds")
+        popped = jnp.where(sp > 0, top, _EMPTY)
+        node = jnp.where(swap, second, jnp.where(pop, popped, cur))
+        sp = sp - (pop & (sp > 0)).astype(jnp.int32) + push.astype(jnp.int32)
+
+        is_internal = (node >= 0) & (node != _EMPTY)
+        b = gather_rows(self.node_bounds, jnp.where(is_internal, node, 0))
+        d0 = kernels.point_box_distance2(lanes, *(b[..., k] for k in range(6)))
+        d1 = kernels.point_box_distance2(lanes, *(b[..., k] for k in range(6, 12)))
+        return dict(node=node, near0=jnp.where(d0 <= limit, d0, jnp.inf),
+                    near1=jnp.where(d1 <= limit, d1, jnp.inf), tested=is_internal, stack=stack,
+                    sp=sp, queue=queue, tri_t=tri_t, tri_row=tri_row), acc_state
 
 
 def _put_along_last(a: jax.Array, index: jax.Array, value: jax.Array) -> jax.Array:

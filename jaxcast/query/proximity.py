@@ -1,0 +1,293 @@
+"""Point queries: the closest point of the mesh, the distance to it, the signed
+distance. Each runs a nearest-point accumulator through the shared driver
+(:func:`jaxcast.query.driver.trace`) over an accelerator's point traversal.
+
+Traversal (no gradient) finds the nearest triangle of each point; which of its
+features is nearest (face, edge, vertex) is then decided once more on that triangle,
+and the closest point is re-evaluated from the triangle's vertices by a smooth formula
+for that feature (:func:`jaxcast.kernels.closest_point_smooth`), so ``grad`` reaches
+the points and, through ``refit``, the vertices.
+
+The sign of :func:`signed_distance` is that of ``(p - q) . N``, ``q`` the closest point
+and ``N`` the angle-weighted pseudonormal of the feature ``q`` lies on (Bærentzen and
+Aanæs 2005): the face normal in a face's interior, the sum of the two faces' normals
+on an edge, the sum of the incident faces' normals weighted by their angles at a
+vertex. For a closed, consistently oriented mesh this is exactly inside/outside.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import kernels
+from .._pytree import pytree_dataclass
+from ..geometry import float_dtype, is_concrete
+from ..rays import as_points
+from .accumulators import NearestPointAccumulator
+from .driver import DEFAULT_POOL_SIZE, check_query, trace
+from .sharding import _kept_while_alive, dispatch, is_traced
+
+__all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals"]
+
+
+class ClosestPoint(NamedTuple):
+    """The closest point of the mesh to each query point.
+
+    Attributes:
+      point: ``(N, 3)`` the closest point; ``inf`` where nothing is within
+        ``max_distance``.
+      distance: ``(N,)`` Euclidean distance to it; ``inf`` where nothing is within
+        ``max_distance``.
+      prim: ``(N,)`` int32 face index in the input mesh; ``-1`` where nothing is
+        within ``max_distance``.
+      u, v: ``(N,)`` barycentrics, ``point = (1-u-v) v0 + u v1 + v v2``; 0 where
+        nothing was found.
+    """
+
+    point: jax.Array
+    distance: jax.Array
+    prim: jax.Array
+    u: jax.Array
+    v: jax.Array
+
+
+def _point_lanes(table: jax.Array, ids: jax.Array) -> kernels.PointLanes:
+    """Lanes for points ``ids``; ids ``>= N`` get ``max_d2 = -1`` (nothing to find)."""
+    n = table.shape[0]
+    live = ids < n
+    row = table.at[jnp.minimum(ids, n - 1).astype(jnp.uint32)].get(mode="promise_in_bounds")
+    return kernels.PointLanes(px=row[:, 0], py=row[:, 1], pz=row[:, 2],
+                              max_d2=jnp.where(live, row[:, 3], -1))
+
+
+def _nearest_rows(accel, points, max_distance, pool_size):
+    """Traversal: ``(d2, row)`` of the nearest triangle-table row of each point."""
+    dtype = points.dtype
+    md = max_distance.astype(dtype)
+    max_d2 = jnp.where(md >= 0, md * md, -1)  # a negative limit (traced) finds nothing
+    table = jax.lax.stop_gradient(jnp.concatenate([points, max_d2[:, None]], axis=1))
+    return trace(accel.point_traversal(), table, NearestPointAccumulator(), None, pool_size,
+                 lanes_for=_point_lanes)
+
+
+def _evaluate(accel, points, row):
+    """Closest point, distance, barycentrics and feature on the found rows, smooth in
+    ``points`` and the triangles' coordinates."""
+    hit = row >= 0
+    safe = jnp.where(hit, row, 0)
+    coords = accel.triangles.coords.astype(points.dtype)
+    still = jax.lax.stop_gradient(points)
+    lanes = kernels.PointLanes(px=still[:, 0], py=still[:, 1], pz=still[:, 2],
+                               max_d2=jnp.zeros_like(still[:, 0]))
+    found = kernels.closest_point_on_triangle(lanes, jax.lax.stop_gradient(coords), safe)
+    feature = found[3]
+    r, u, v = kernels.closest_point_smooth(points, coords[safe], feature)
+    d2 = jnp.sum(r * r, axis=-1)
+    pos = d2 > 0
+    dist = jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, 1)), 0)  # no NaN gradient at 0
+    return dict(hit=hit, safe=safe, r=r, u=u, v=v, d=dist, feature=feature,
+                r_found=jnp.stack(found[4:7], axis=-1))
+
+
+def _closest_point_impl(accel, batch, pool_size: int) -> ClosestPoint:
+    points, max_distance = batch
+    _, row = _nearest_rows(accel, points, max_distance, pool_size)
+    e = _evaluate(accel, points, row)
+    hit = e["hit"]
+    inf = jnp.asarray(jnp.inf, points.dtype)
+    return ClosestPoint(
+        point=jnp.where(hit[:, None], points + e["r"], inf),
+        distance=jnp.where(hit, e["d"], inf),
+        prim=jnp.where(hit, accel.triangles.prim[e["safe"]], -1),
+        u=jnp.where(hit, e["u"], 0), v=jnp.where(hit, e["v"], 0))
+
+
+_closest_point = jax.jit(_closest_point_impl, static_argnames=("pool_size",))
+
+
+@pytree_dataclass
+class _WithNormals:
+    """A traversal view and its per-row feature pseudonormals, dispatched as one."""
+
+    accel: Any
+    normals: jax.Array
+
+    def traversal_view(self):
+        return self
+
+
+def _signed_distance_impl(wrapped, batch, pool_size: int) -> jax.Array:
+    accel, normals = wrapped.accel, wrapped.normals
+    points, max_distance = batch
+    _, row = _nearest_rows(accel, points, max_distance, pool_size)
+    e = _evaluate(accel, points, row)
+    n = jax.lax.stop_gradient(normals).astype(points.dtype)[e["safe"]].reshape(-1, 7, 3)
+    pick = jnp.take_along_axis(n, e["feature"][:, None, None], axis=1)[:, 0]
+    # The sign from traversal's own q - p (relative to the point, exact to rounding).
+    side = -jnp.sum(jax.lax.stop_gradient(e["r_found"]) * pick, axis=-1)
+    sign = jnp.where(side < 0, -1, 1).astype(points.dtype)
+    return jnp.where(e["hit"], sign * e["d"], jnp.inf)
+
+
+_signed_distance = jax.jit(_signed_distance_impl, static_argnames=("pool_size",))
+
+
+def _vertex_ids(accel) -> np.ndarray:
+    """``(F, 3)`` vertex ids of each triangle-table row: vertices at the same position
+    are one vertex (from the coordinates when concrete, else from the face indices)."""
+    coords = accel.triangles.coords
+    if is_concrete(coords) and not is_traced(coords):
+        pts = np.asarray(coords).reshape(-1, 3)
+        _, inverse = np.unique(pts, axis=0, return_inverse=True)
+        return inverse.reshape(-1, 3).astype(np.int32)
+    faces = getattr(accel, "faces", None)
+    if faces is None or not is_concrete(faces) or is_traced(faces):
+        raise ValueError(
+            "signed_distance needs the accelerator's topology: pass a concrete accelerator "
+            "(or refit one that is concrete, closing over it in jit)")
+    return np.asarray(faces, np.int32)
+
+
+def _edge_ids(vid: np.ndarray) -> np.ndarray:
+    """``(F, 3)`` ids of edges ``k -> k+1`` of each row, shared by the rows that share
+    the two vertices."""
+    a = vid
+    b = np.roll(vid, -1, axis=1)
+    key = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=-1).reshape(-1, 2)
+    _, inverse = np.unique(key, axis=0, return_inverse=True)
+    return inverse.reshape(-1, 3).astype(np.int32)
+
+
+def _normals_from(coords: jax.Array, vid: np.ndarray, eid: np.ndarray) -> jax.Array:
+    """``(F, 21)``: per row the face normal, the pseudonormals of its edges 0, 1, 2 and
+    of its vertices 0, 1, 2 (feature order of :func:`kernels.closest_point_on_triangle`)."""
+    tri = coords.reshape(-1, 3, 3)
+    n = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = jnp.linalg.norm(n, axis=-1, keepdims=True)
+    unit = jnp.where(length > 0, n / jnp.where(length > 0, length, 1), 0)
+    angles = []
+    for k in range(3):
+        x = tri[:, (k + 1) % 3] - tri[:, k]
+        y = tri[:, (k + 2) % 3] - tri[:, k]
+        angles.append(jnp.arctan2(jnp.linalg.norm(jnp.cross(x, y), axis=-1), jnp.sum(x * y, axis=-1)))
+    angle = jnp.stack(angles, axis=1)  # (F, 3)
+    nv = int(vid.max()) + 1
+    ne = int(eid.max()) + 1
+    vsum = jax.ops.segment_sum((angle[..., None] * unit[:, None, :]).reshape(-1, 3),
+                               jnp.asarray(vid.reshape(-1)), num_segments=nv)
+    esum = jax.ops.segment_sum(jnp.repeat(unit, 3, axis=0), jnp.asarray(eid.reshape(-1)),
+                               num_segments=ne)
+    edges = esum[jnp.asarray(eid)]  # (F, 3, 3)
+    verts = vsum[jnp.asarray(vid)]
+    return jnp.concatenate([n, edges.reshape(-1, 9), verts.reshape(-1, 9)], axis=1)
+
+
+_NORMALS: dict[int, Any] = {}
+
+
+def feature_normals(accel: Any) -> jax.Array:
+    """``(F, 21)`` pseudonormals of every triangle-table row's features (face, edges
+    0-2, vertices 0-2), as :func:`signed_distance` uses them; kept while a concrete
+    accelerator lives."""
+    def make():
+        vid = _vertex_ids(accel)
+        return _normals_from(jax.lax.stop_gradient(accel.triangles.coords), vid, _edge_ids(vid))
+
+    if is_traced(accel.triangles.coords):
+        return make()
+    return _kept_while_alive(_NORMALS, accel, ("normals", id(accel)), make)
+
+
+def _check_point_query(accel, points, max_distance, pool_size):
+    pool_size = check_query(accel, None, pool_size)
+    accel.point_traversal()  # ValueError for structures without one
+    points = as_points("points", points)
+    n = points.shape[0]
+    if not isinstance(max_distance, jax.Array) or (is_concrete(max_distance) and np.size(max_distance) == 1):
+        max_distance = np.asarray(max_distance)
+    if max_distance.ndim == 0:
+        max_distance = max_distance.reshape(1)
+    if max_distance.ndim != 1 or max_distance.shape[0] not in (1, n):
+        raise ValueError(f"max_distance must be a scalar or have shape ({n},), "
+                         f"got {tuple(max_distance.shape)}")
+    if is_concrete(max_distance):
+        values = np.asarray(max_distance)
+        if not np.issubdtype(values.dtype, np.number) or np.any(np.isnan(values)) or np.any(values < 0):
+            raise ValueError("max_distance must be >= 0 (inf for no limit), got "
+                             f"{values.ravel()[:4].tolist()}")
+    dtype = jnp.result_type(float_dtype(points), accel.triangles.coords.dtype)
+    if not isinstance(points, jax.core.Tracer):
+        points = jnp.asarray(points, dtype)
+    else:
+        points = points.astype(dtype)
+    max_distance = jnp.broadcast_to(jnp.asarray(max_distance, dtype), (n,))
+    return pool_size, points, max_distance, dtype
+
+
+def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
+                  pool_size: int = DEFAULT_POOL_SIZE) -> ClosestPoint:
+    """The closest point of the mesh to each of ``points``.
+
+    Args:
+      accel: a :class:`jaxcast.BVH` or :class:`jaxcast.BruteForce`.
+      points: ``(N, 3)`` query points (``N = 0`` gives empty fields).
+      max_distance: look no farther (scalar or ``(N,)``, ``>= 0``); points with
+        nothing within it get ``prim = -1``, ``distance = point = inf``.
+      pool_size: lanes traversed at once (static); see :func:`jaxcast.query.driver.trace`.
+
+    Returns:
+      :class:`ClosestPoint` with ``(N,)`` fields (``point`` is ``(N, 3)``). Of faces at
+      equal distance (a point nearest to a shared edge or vertex) one is reported.
+
+    Differentiable: ``point``, ``distance``, ``u``, ``v`` carry gradients to ``points``
+    and, via ``refit``, to vertex positions (off the surface, the gradient of the
+    distance with respect to the point is the unit vector from the closest point).
+    Which triangle and feature is nearest is discrete. Outside ``jit``, non-finite or
+    misshapen ``points`` and a negative or NaN ``max_distance`` raise ``ValueError``
+    naming the argument; inside ``jit`` a NaN point finds nothing (``prim = -1``,
+    ``distance = inf``), and so does a negative ``max_distance``.
+    """
+    pool_size, points, max_distance, dtype = _check_point_query(accel, points, max_distance, pool_size)
+    n = points.shape[0]
+    if n == 0:
+        return ClosestPoint(jnp.zeros((0, 3), dtype), jnp.zeros((0,), dtype),
+                            jnp.zeros((0,), jnp.int32), jnp.zeros((0,), dtype), jnp.zeros((0,), dtype))
+    return dispatch(_closest_point, accel, (points, max_distance), pool_size=pool_size)
+
+
+def distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
+             pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
+    """``(N,)`` distance from each of ``points`` to the mesh (``inf`` beyond
+    ``max_distance``); arguments as in :func:`closest_point`."""
+    return closest_point(accel, points, max_distance, pool_size=pool_size).distance
+
+
+def signed_distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
+                    pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
+    """``(N,)`` signed distance from each of ``points`` to the mesh: negative inside,
+    positive outside (Open3D's convention; trimesh's is the opposite, see
+    :func:`jaxcast.trimesh.signed_distance`). ``inf`` beyond ``max_distance``.
+
+    The sign is the side of the nearest feature by its angle-weighted pseudonormal
+    (module docstring): exact inside/outside for a closed, consistently oriented mesh
+    (vertices at equal positions count as one). For open meshes and soups it is the
+    side of the nearest feature: in front of or behind its faces, the front being where
+    their normals (right-handed ``v0, v1, v2``) point; near a hole or an edge where
+    orientations disagree it is that local side, not an inside/outside answer. 0 on the
+    surface. Differentiable in ``points`` and, via ``refit``, in vertices like
+    :func:`distance` (the sign is piecewise constant). Arguments as in
+    :func:`closest_point`.
+    """
+    pool_size, points, max_distance, dtype = _check_point_query(accel, points, max_distance, pool_size)
+    n = points.shape[0]
+    if n == 0:
+        return jnp.zeros((0,), dtype)
+    from .sharding import traversal_view
+
+    wrapped = _WithNormals(traversal_view(accel), feature_normals(accel))
+    return dispatch(_signed_distance, wrapped, (points, max_distance), pool_size=pool_size)
