@@ -47,6 +47,8 @@ _QUEUE_BITS = _LEAF_SHIFT + 1
 _QUEUE_COUNT = np.int32((1 << _QUEUE_BITS) - 1)
 MAX_FACES = 2**31 // (1 << _QUEUE_BITS) - 1
 _EMPTY = np.int32(np.iinfo(np.int32).max)  # "no node": the lane has nothing left to visit
+# Triangles a point-traversal step tests (rays test one): see point_traversal_step.
+POINT_TRIANGLES_PER_STEP = 1
 
 
 def _leaf_code(start: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -563,10 +565,21 @@ class BVH(Accelerator):
         acc_state = acc.update(acc_state, st["tri_t"] < jnp.inf, st["tri_t"], st["tri_row"])
         limit = acc.limit(acc_state, lanes)
 
-        pending = (queue & _QUEUE_COUNT) != 0
-        tri_row = jnp.minimum(queue >> _QUEUE_BITS, self.triangles.size - 1)
-        tri_t = point_triangle_distance2(self.triangles, lanes, tri_row, pending, limit)
-        queue = jnp.where(pending, queue + _QUEUE_COUNT, queue)
+        # The next POINT_TRIANGLES_PER_STEP triangles of the leaf; the nearest of them
+        # is applied next iteration.
+        count = queue & _QUEUE_COUNT
+        first_row = queue >> _QUEUE_BITS
+        tri_t = tri_row = None
+        for j in range(POINT_TRIANGLES_PER_STEP):
+            row_j = jnp.minimum(first_row + j, self.triangles.size - 1)
+            d_j = point_triangle_distance2(self.triangles, lanes, row_j, count > j, limit)
+            if tri_t is None:
+                tri_t, tri_row = d_j, row_j
+            else:
+                closer = d_j < tri_t
+                tri_t, tri_row = jnp.where(closer, d_j, tri_t), jnp.where(closer, row_j, tri_row)
+        used = jnp.minimum(count, POINT_TRIANGLES_PER_STEP)
+        queue = queue + used * _QUEUE_COUNT  # rows advance by `used`, the count drops by it
         queue_free = (queue & _QUEUE_COUNT) == 0
 
         is_internal = (node >= 0) & (node != _EMPTY)

@@ -183,6 +183,11 @@ class Containment(NamedTuple):
 
 
 def _containment(accel, points: jax.Array, max_hits: int, kernel: str, pool_size: int):
+    from . import proximity
+
+    normals = None
+    if isinstance(accel, proximity._WithNormals):
+        accel, normals = accel.accel, accel.normals
     dtype = jnp.result_type(points.dtype, accel.triangles.coords.dtype)
     points = jax.lax.stop_gradient(points).astype(dtype)
     n = points.shape[0]
@@ -190,24 +195,37 @@ def _containment(accel, points: jax.Array, max_hits: int, kernel: str, pool_size
     dirs = jnp.asarray(CONTAINS_DIRECTIONS / np.linalg.norm(CONTAINS_DIRECTIONS, axis=1,
                                                             keepdims=True), dtype)
     eps = float(np.finfo(dtype).eps)
-    scale = coordinate_scale(accel, dtype) + jnp.max(jnp.abs(points))
-    on_tol = DEDUP_ULPS * eps * scale
+    # Rounding in the kernels is relative to the mesh's and this point's coordinates
+    # (a per-point scale: one far point must not widen every other point's tolerance).
+    own = jnp.max(jnp.abs(points), axis=1)
+    on_tol = DEDUP_ULPS * eps * (coordinate_scale(accel, dtype) + own)
     origins = jnp.tile(points, (r, 1))  # ray j of point i is row j * n + i
     directions = jnp.repeat(dirs, n, axis=0)
     # tmin < 0 so that a point on the surface sees that surface at |t| <= on_tol,
     # whatever the sign its rounding gives t.
-    rays = unchecked_rays(origins, directions, tmin=-on_tol)
+    rays = unchecked_rays(origins, directions, tmin=-jnp.tile(on_tol, r))
     hits = _all_hits_impl(accel, rays, max_hits, kernel, pool_size)
     t = hits.t.reshape(r, n, max_hits)
     found = hits.hit.reshape(r, n, max_hits)
-    on_surface = jnp.any(found & (jnp.abs(t) <= on_tol), axis=(0, 2))
-    crossings = jnp.sum(found & (t > on_tol), axis=-1)
+    tol = on_tol[None, :, None]
+    on_surface = jnp.any(found & (jnp.abs(t) <= tol), axis=(0, 2))
+    crossings = jnp.sum(found & (t > tol), axis=-1)
     saturated = jnp.sum(found, axis=-1) >= max_hits
     odd = (crossings % 2 == 1) & ~saturated
     even = (crossings % 2 == 0) & ~saturated
     votes_in, votes_out = jnp.sum(odd, axis=0), jnp.sum(even, axis=0)
     inside = on_surface | (votes_in > votes_out)
     undecided = ~on_surface & (votes_in == votes_out)
+    if normals is not None:
+        # Within on_tol of the surface a ray's crossing there cannot be told from its
+        # origin's rounding: the side of the nearest feature decides instead (the
+        # signed distance, exact there), and only points within two ulps of their own
+        # coordinates count as on the surface. The point traversal prunes everything
+        # beyond on_tol at once, so points away from the surface cost a few steps.
+        sd = proximity.signed_distance_of(accel, normals, points, on_tol, pool_size)
+        near = sd < jnp.inf
+        inside = jnp.where(near, sd <= 2 * eps * own, inside)
+        undecided = undecided & ~near
     return Containment(inside=inside, undecided=undecided)
 
 
@@ -227,6 +245,10 @@ def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "w
         return Containment(jnp.zeros((0,), bool), jnp.zeros((0,), bool))
     if not isinstance(points, jax.core.Tracer):
         points = jnp.asarray(points, jnp.result_type(float_dtype(points), accel.triangles.coords.dtype))
+    from . import proximity
+
+    if proximity.supports_points(accel):
+        accel = proximity.with_normals(accel)
     return dispatch(_containment_jit, accel, points, max_hits=max_hits, kernel=kernel,
                     pool_size=pool_size)
 
@@ -243,9 +265,13 @@ def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "wate
     A cavity (an inner shell, e.g. from a boolean difference) is outside: its walls
     add two crossings.
 
-    Points on the surface, i.e. within ``32 eps`` times the coordinate scale (largest
-    ``|coordinate|`` of the mesh and the points) of it, are inside: the solid is
-    closed. A ray that fills all ``max_hits`` slots abstains; if all three abstain the
+    Points within ``32 eps`` times the coordinate scale (largest ``|coordinate|`` of
+    the mesh plus that of the point) of the surface, where a ray cannot tell a crossing
+    from its origin's rounding, are decided by the side of the nearest feature instead
+    (the sign of :func:`jaxcast.signed_distance`, on accelerators with a point
+    traversal: BVH, brute force), so the two agree there; points within two ulps of
+    their own largest coordinate of the surface count as on it and are inside: the
+    solid is closed. On the other accelerators such points are inside. A ray that fills all ``max_hits`` slots abstains; if all three abstain the
     point is reported outside — raise ``max_hits`` for meshes with more than ~30 layers
     (the trimesh engine does so automatically). Meshes that are not closed give
     unspecified answers near their holes. :func:`containment` also reports which points

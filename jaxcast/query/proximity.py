@@ -32,7 +32,8 @@ from .accumulators import NearestPointAccumulator
 from .driver import DEFAULT_POOL_SIZE, check_query, trace
 from .sharding import _kept_while_alive, dispatch, is_traced
 
-__all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals"]
+__all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals",
+           "signed_distance_of", "supports_points", "with_normals"]
 
 
 class ClosestPoint(NamedTuple):
@@ -122,8 +123,14 @@ class _WithNormals:
 
 
 def _signed_distance_impl(wrapped, batch, pool_size: int) -> jax.Array:
-    accel, normals = wrapped.accel, wrapped.normals
     points, max_distance = batch
+    return signed_distance_of(wrapped.accel, wrapped.normals, points, max_distance, pool_size)
+
+
+def signed_distance_of(accel, normals, points, max_distance, pool_size: int) -> jax.Array:
+    """:func:`signed_distance` inside a jitted program: ``accel`` a traversal view,
+    ``normals`` its :func:`feature_normals`, ``points (N, 3)`` and ``max_distance (N,)``
+    in the compute dtype."""
     _, row = _nearest_rows(accel, points, max_distance, pool_size)
     e = _evaluate(accel, points, row)
     n = jax.lax.stop_gradient(normals).astype(points.dtype)[e["safe"]].reshape(-1, 7, 3)
@@ -188,6 +195,18 @@ def _normals_from(coords: jax.Array, vid: np.ndarray, eid: np.ndarray) -> jax.Ar
 
 
 _NORMALS: dict[int, Any] = {}
+
+
+def supports_points(accel: Any) -> bool:
+    """``accel`` has a point traversal (see :data:`jaxcast.accel.base.POINT_ACCELERATORS`)."""
+    return hasattr(accel, "point_traversal_step")
+
+
+def with_normals(accel: Any) -> _WithNormals:
+    """``accel``'s traversal view with its feature pseudonormals, for :func:`dispatch`."""
+    from .sharding import traversal_view
+
+    return _WithNormals(traversal_view(accel), feature_normals(accel))
 
 
 def feature_normals(accel: Any) -> jax.Array:
@@ -287,7 +306,4 @@ def signed_distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     n = points.shape[0]
     if n == 0:
         return jnp.zeros((0,), dtype)
-    from .sharding import traversal_view
-
-    wrapped = _WithNormals(traversal_view(accel), feature_normals(accel))
-    return dispatch(_signed_distance, wrapped, (points, max_distance), pool_size=pool_size)
+    return dispatch(_signed_distance, with_normals(accel), (points, max_distance), pool_size=pool_size)
