@@ -343,3 +343,107 @@ def _closest(bvh, rays):
 def _multi(bvh, rays, k: int):
     hits = query.all_hits(bvh, rays, max_hits=k)
     return hits.t, hits.prim
+
+
+# --- point queries, with trimesh.proximity's signatures ----------------------------
+_PROXIMITY: dict = {}
+
+
+def _proximity_accel(mesh: Any) -> dict:
+    """The BVH of ``mesh`` mapped into a unit box (float32 stays accurate wherever the
+    mesh lies), kept while the mesh lives and rebuilt when its content hash changes."""
+    import weakref
+
+    key = id(mesh)
+    stamp = mesh.__hash__()
+    entry = _PROXIMITY.get(key)
+    if entry is not None and entry["stamp"] == stamp:
+        return entry
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces)
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    extent = float((hi - lo).max())
+    center, scale = (lo + hi) / 2, (1.0 / extent if extent > 0 else 1.0)
+    mapped = (vertices - center) * scale
+    dtype = float_dtype(mapped)
+    entry = dict(stamp=stamp, bvh=BVH.build(Mesh(mapped.astype(dtype), faces)), center=center,
+                 scale=scale, dtype=dtype)
+    if key not in _PROXIMITY:
+        weakref.finalize(mesh, _PROXIMITY.pop, key, None)
+    _PROXIMITY[key] = entry
+    return entry
+
+
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest points on triangles ``a, b, c`` to ``p`` ``(n, 3)``, float64: the plane
+    projection where it falls inside, else the nearest of the clamped edges."""
+    def dot(x, y):
+        return np.einsum("ij,ij->i", x, y)
+
+    best = None
+    best_d = np.full(p.shape[0], np.inf)
+    for s, e in ((a, b - a), (b, c - b), (c, a - c)):
+        ee = dot(e, e)
+        t = np.clip(np.divide(dot(p - s, e), ee, out=np.zeros_like(ee), where=ee > 0), 0, 1)
+        q = s + t[:, None] * e
+        d = dot(q - p, q - p)
+        closer = d < best_d
+        best = q if best is None else np.where(closer[:, None], q, best)
+        best_d = np.where(closer, d, best_d)
+    n = np.cross(b - a, c - a)
+    nn = dot(n, n)
+    ok = nn > 0
+    q = p - n * np.divide(dot(p - a, n), nn, out=np.zeros_like(nn), where=ok)[:, None]
+    inside = ok.copy()
+    for s, e in ((a, b - a), (b, c - b), (c, a - c)):
+        inside &= dot(np.cross(e, q - s), n) >= 0
+    return np.where(inside[:, None], q, best)
+
+
+def _query_points(mesh: Any, points: Any, signed: bool):
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (n, 3), got {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points must be finite")
+    a = _proximity_accel(mesh)
+    mapped = (points - a["center"]) * a["scale"]
+    n = mapped.shape[0]
+    prim = np.zeros(n, np.int64)
+    sign = np.ones(n)
+    for start in range(0, n, CHUNK):
+        m = min(CHUNK, n - start)
+        p = np.repeat(mapped[start:start + 1], _bucket(m), axis=0)
+        p[:m] = mapped[start:start + m]
+        p = jnp.asarray(p, a["dtype"])
+        prim[start:start + m] = np.asarray(query.closest_point(a["bvh"], p).prim)[:m]
+        if signed:
+            sign[start:start + m] = np.where(np.asarray(query.signed_distance(a["bvh"], p))[:m] < 0, -1.0, 1.0)
+    tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[prim]]
+    closest = _closest_on_triangles(points, tri[:, 0], tri[:, 1], tri[:, 2])
+    dist = np.linalg.norm(points - closest, axis=1)
+    return closest, dist, prim, sign
+
+
+def closest_point(mesh: Any, points: Any):
+    """``trimesh.proximity.closest_point`` with jaxcast's BVH: ``(closest (n, 3),
+    distance (n,), triangle_id (n,))``, float64.
+
+    The nearest triangle is found in float32 (float64 with ``jax_enable_x64``) in the
+    mesh mapped to a unit box; the closest point on it and its distance are then
+    computed in float64 from the mesh's own vertices. Of triangles at equal distance
+    (a point nearest to a shared edge or vertex) one is reported, not necessarily the
+    one trimesh reports. Non-finite or misshapen ``points`` raise ``ValueError``.
+    """
+    closest, dist, prim, _ = _query_points(mesh, points, signed=False)
+    return closest, dist, prim
+
+
+def signed_distance(mesh: Any, points: Any) -> np.ndarray:
+    """``trimesh.proximity.signed_distance`` with jaxcast's BVH: ``(n,)`` float64
+    distances, positive inside the mesh, negative outside (trimesh's convention, the
+    opposite of :func:`jaxcast.signed_distance`). The side is that of the nearest
+    feature's angle-weighted pseudonormal (see :func:`jaxcast.signed_distance`); the
+    magnitude as in :func:`closest_point`."""
+    _, dist, _, sign = _query_points(mesh, points, signed=True)
+    return -sign * dist
