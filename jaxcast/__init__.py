@@ -13,6 +13,7 @@ from .accel import BSP, BVH, painter_order, BruteForce, Grid, Octree
 from .geometry import Mesh, load
 from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containment, contains,
                     count_hits)
+from .query import ClosestPoint, closest_point, distance, signed_distance
 from .rays import Camera, Rays, unchecked_rays
 from .normals import hit_normals, shading_normals
 from .sensors import Lidar, LidarScan, intensity, point_cloud, range_image, scan
@@ -25,4 +26,5 @@ __version__ = "0.1.0"
 __all__ = ["Mesh", "load", "Rays", "unchecked_rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
            "PointLight", "render", "hit_normals", "shading_normals", "Lidar", "LidarScan", "scan",
-           "range_image", "point_cloud", "intensity", "__version__"]
+           "range_image", "point_cloud", "intensity", "ClosestPoint", "closest_point", "distance",
+           "signed_distance", "__version__"]

@@ -6,4 +6,5 @@ Kept so that test modules importing ``reference`` keep working; the helpers live
 
 from jaxcast.testing import (all_hits_reference, brute_force, hit_distances,  # noqa: F401
                              inside_points, load_trimesh, random_box_rays, random_rays,
-                             random_soup, triangle_box_overlap)
+                             random_soup, triangle_box_overlap, closest_point,
+                             closest_point_triangles, winding_number)

@@ -38,7 +38,8 @@ from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from . import bvh_host
 from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_choice, check_int,
-                   check_refit_vertices, gather_rows, triangle_distance)
+                   check_refit_vertices, gather_rows, point_triangle_distance2,
+                   triangle_distance)
 from .stack import NO_NODE, read_slot, write_slot
 
 __all__ = ["BVH"]
@@ -503,17 +504,19 @@ class BVH(Accelerator):
     # through the loop carry. Stored there, each is computed once; used within the same
     # iteration, XLA would fuse a copy of the test into every consumer.
     def traversal_init(self, lanes: kernels.RayLanes) -> dict:
-        p = lanes.ox.shape
+        return self._walk_init(lanes.ox.shape, lanes.ox.dtype)
+
+    def _walk_init(self, p: tuple, dtype) -> dict:
         zero = jnp.zeros(p, jnp.int32)
         return dict(
             node=zero,  # the root
-            near0=jnp.full(p, jnp.inf, lanes.ox.dtype),
-            near1=jnp.full(p, jnp.inf, lanes.ox.dtype),
+            near0=jnp.full(p, jnp.inf, dtype),
+            near1=jnp.full(p, jnp.inf, dtype),
             tested=jnp.zeros(p, bool),
             stack=jnp.zeros(p + (self.stack_size,), jnp.int32),
             sp=zero,
             queue=zero,
-            tri_t=jnp.full(p, jnp.inf, lanes.ox.dtype),
+            tri_t=jnp.full(p, jnp.inf, dtype),
             tri_row=zero,
         )
 
@@ -540,6 +543,20 @@ class BVH(Accelerator):
         triangles, so it rarely idles. Pruning uses the nearest hit so far, which is
         only ever farther than the final one, so it stays correct.
         """
+        def triangle(row, valid, limit):
+            return triangle_distance(self.triangles, lanes, row, valid, limit, kernel)
+
+        def child(box, limit):
+            hit, t_near = kernels.ray_box(lanes, *box, limit)
+            return jnp.where(hit, t_near, jnp.inf)
+
+        return self._walk(st, acc, acc_state, lanes, triangle, child)
+
+    def _walk(self, st: dict, acc, acc_state, lanes, triangle, child):
+        """The step both traversals share. ``triangle(row, valid, limit)`` and
+        ``child(box, limit)`` (``box`` the six bounds ``lo xyz hi xyz``) return the
+        distance of a triangle or a child box, ``inf`` where it is missed or beyond
+        ``limit``: the ray's ``t``, or the point's squared distance."""
         node, stack, sp = st["node"], st["stack"], st["sp"]
         queue = st["queue"]
         acc_state = acc.update(acc_state, st["tri_t"] < jnp.inf, st["tri_t"], st["tri_row"])
@@ -549,7 +566,7 @@ class BVH(Accelerator):
         # Next triangle of the leaf being tested; its result is applied next iteration.
         pending = (queue & _QUEUE_COUNT) != 0
         tri_row = jnp.minimum(queue >> _QUEUE_BITS, self.triangles.size - 1)
-        tri_t = triangle_distance(self.triangles, lanes, tri_row, pending, limit, kernel)
+        tri_t = triangle(tri_row, pending, limit)
         # Next row, one triangle fewer: + (1 << _QUEUE_BITS) - 1.
         queue = jnp.where(pending, queue + _QUEUE_COUNT, queue)
         queue_free = (queue & _QUEUE_COUNT) == 0
@@ -595,8 +612,34 @@ class BVH(Accelerator):
         # Test the children of the new node; used next iteration.
         is_internal = (node >= 0) & (node != NO_NODE)
         b = gather_rows(self.node_bounds, jnp.where(is_internal, node, 0))
-        h0, n0 = kernels.ray_box(lanes, *(b[..., k] for k in range(6)), limit)
-        h1, n1 = kernels.ray_box(lanes, *(b[..., k] for k in range(6, 12)), limit)
-        return dict(node=node, near0=jnp.where(h0, n0, jnp.inf), near1=jnp.where(h1, n1, jnp.inf),
-                    tested=is_internal, stack=stack, sp=sp, queue=queue, tri_t=tri_t,
-                    tri_row=tri_row), acc_state
+        near0 = child([b[..., k] for k in range(6)], limit)
+        near1 = child([b[..., k] for k in range(6, 12)], limit)
+        return dict(node=node, near0=near0, near1=near1, tested=is_internal, stack=stack, sp=sp,
+                    queue=queue, tri_t=tri_t, tri_row=tri_row), acc_state
+
+    # --- point traversal (closest point) --------------------------------------------
+    # The ray traversal's state and step (see _walk), with the point-box squared
+    # distance for the slab test and the point-triangle squared distance for the ray
+    # kernel: nearest child first, the far one pushed, both pruned against the best
+    # squared distance so far (the accumulator's limit). near0/near1 then hold the
+    # children's squared distances, tri_t the last triangle's.
+    def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:
+        return self._walk_init(lanes.px.shape, lanes.px.dtype)
+
+    def point_traversal_active(self, st: dict) -> jax.Array:
+        return self.traversal_active(st)
+
+    def point_traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.PointLanes) -> dict:
+        return self.traversal_restart(st, mask, lanes)
+
+    def point_traversal_step(self, st: dict, lanes: kernels.PointLanes, acc, acc_state):
+        """One iteration of the point traversal: :meth:`traversal_step` with point
+        distances for the box and triangle tests."""
+        def triangle(row, valid, limit):
+            return point_triangle_distance2(self.triangles, lanes, row, valid, limit)
+
+        def child(box, limit):
+            d = kernels.point_box_distance2(lanes, *box)
+            return jnp.where(d <= limit, d, jnp.inf)
+
+        return self._walk(st, acc, acc_state, lanes, triangle, child)
