@@ -73,8 +73,8 @@ from .accel import BVH
 from .geometry import Mesh, float_dtype
 from .rays import unchecked_rays
 
-__all__ = ["RayMeshIntersector", "install", "uninstall", "installed", "is_installed", "BUCKETS",
-           "CHUNK"]
+__all__ = ["RayMeshIntersector", "install", "uninstall", "installed", "is_installed",
+           "closest_point", "signed_distance", "BUCKETS", "CHUNK"]
 
 #: Padded ray counts; a call traces ``ceil(n / CHUNK)`` chunks, each padded to the
 #: smallest bucket that holds it.

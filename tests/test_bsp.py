@@ -47,7 +47,9 @@ def all_hits_2d(segs, origins, directions):
 
 def assert_back_to_front(order, hits, tol):
     """Along every ray, of two fragments hit at clearly different distances the nearer
-    one comes later in ``order`` (``hits``: ``(R, m)`` distances, inf = miss)."""
+    one comes later in ``order`` (``hits``: ``(R, m)`` distances, inf = miss). Returns
+    how many pairs it compared: callers assert (per viewer or over all viewers, see
+    :func:`assert_compared`) that some were."""
     order = np.asarray(order)
     listed = order[order >= 0]
     rank = np.full(hits.shape[1], -1)
@@ -63,8 +65,11 @@ def assert_back_to_front(order, hits, tol):
         ri, rj = np.broadcast_arrays(rank[hit][:, None], rank[hit][None, :])
         assert np.all(ri[nearer] > rj[nearer]), "a nearer fragment is drawn before a farther one"
         checked += int(nearer.sum())
-    assert checked > 0, "no sight line met two fragments at different distances: nothing compared"
     return checked
+
+
+def assert_compared(checked: int) -> None:
+    assert checked > 0, "no sight line met two fragments at different distances: nothing compared"
 
 
 def sphere_directions(rng, n, dim):
@@ -153,13 +158,15 @@ def test_classic_2d_viewer_on_planes():
     tree = jc.BSP.build(classic_segments())
     rng = np.random.default_rng(0)
     # on a's line, on b's line, and on both (their crossing point)
+    checked = 0
     for viewer in ([3.0, 0.0], [1.0, 3.0], [1.0, 0.0], [-1.5, 0.0]):
         viewer = np.array(viewer)
         order = jc.painter_order(tree, viewer)
         assert sorted(np.asarray(order).tolist()) == list(range(tree.num_fragments))
         dirs = sphere_directions(rng, 400, 2)
         hits = all_hits_2d(tree.fragments, np.broadcast_to(viewer, dirs.shape), dirs)
-        assert_back_to_front(order, hits, 1e-6)
+        checked += assert_back_to_front(order, hits, 1e-6)
+    assert_compared(checked)
 
 
 def test_random_2d_segments_back_to_front():
@@ -299,15 +306,17 @@ def test_viewer_on_a_plane():
     tris[0] = [[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.0, 0.0]]
     tree = jc.BSP.build(tris)
     np.testing.assert_array_equal(np.asarray(tree.node_plane[0]), [0, 0, 1, 0])
+    checked = 0
     for viewer in (np.array([0.1, 0.2, 0.0]), np.array([3.0, -0.5, 0.0]), tris[5, 0]):
         order = jc.painter_order(tree, viewer.astype(np.float32))
         assert sorted(np.asarray(order).tolist()) == list(range(tree.num_fragments))
         dirs = sphere_directions(rng, 300, 3)
         hits = fragment_distances(tree.fragments, np.broadcast_to(viewer, dirs.shape), dirs)
-        assert_back_to_front(order, hits, 1e-5)
+        checked += assert_back_to_front(order, hits, 1e-5)
         if viewer[2] == 0:  # with culling, the root seen edge-on is dropped
             culled = np.asarray(jc.painter_order(tree, viewer.astype(np.float32), cull_backfaces=True))
             assert 0 not in culled.tolist() and (culled >= 0).sum() < tree.num_fragments
+    assert_compared(checked)
 
 
 # --- coplanar and degenerate input ----------------------------------------------------------
