@@ -210,6 +210,13 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     return order, nodes
 
 
+def _triangle_boxes(coords: np.ndarray):
+    """``(F, 3)`` lo and hi of ``(F, 9)`` triangle rows (elementwise: a reduction over
+    a length-3 middle axis is several times slower in NumPy)."""
+    a, b, c = coords[:, 0:3], coords[:, 3:6], coords[:, 6:9]
+    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+
+
 def _flatten(nodes: dict, leaf_size: int):
     """Depth-first numbering of internal nodes and their child codes.
 
@@ -270,8 +277,7 @@ def _host_bounds(coords: np.ndarray, nodes: dict, node: np.ndarray) -> np.ndarra
     level: leaf boxes by one segmented reduction over the leaves' ranges, internal boxes
     bottom-up from their children.
     """
-    pts = coords.reshape(-1, 3, 3)
-    tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
+    tri_lo, tri_hi = _triangle_boxes(coords)
     left, right = nodes["left"], nodes["right"]
     n = left.size
     box_lo = np.empty((n, 3), coords.dtype)
@@ -388,9 +394,7 @@ class BVH(Accelerator):
         t0 = time.perf_counter()
         verts = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces)
-        pts = np.take(verts, faces.ravel(), axis=0).reshape(-1, 3, 3)  # (F, 3, 3)
-        tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
-        del pts
+        tri_lo, tri_hi = _triangle_boxes(np.take(verts, faces.ravel(), axis=0).reshape(-1, 9))
         if method == "sah":
             order, nodes = _build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
         else:
@@ -423,16 +427,15 @@ class BVH(Accelerator):
         dtype = float_dtype(vertices)
         coords = np.take(np.asarray(vertices, dtype), faces_sorted.ravel(), axis=0).reshape(-1, 9)
         if nodes is not None:
-            bounds = jnp.asarray(_host_bounds(coords, nodes, node))
+            bounds = _host_bounds(coords, nodes, node)
         else:
-            bounds = jnp.asarray(_refit_bounds(coords, children, leaf_rows, levels, xp=np))
-        coords = jnp.asarray(coords)
-        children = jnp.asarray(children)
-        leaf_rows = jnp.asarray(leaf_rows)
-        levels = tuple(jnp.asarray(ids) for ids in levels)
+            bounds = _refit_bounds(coords, children, leaf_rows, levels, xp=np)
+        # device_put, not jnp.asarray: the latter compiles a copy per array shape.
+        coords, bounds, children, leaf_rows, prim, faces_sorted, levels = jax.device_put(
+            (coords, bounds, children, leaf_rows, prim, faces_sorted, tuple(levels)))
         return cls(
-            triangles=TriangleTable(coords=coords, prim=jnp.asarray(prim)),
-            node_bounds=bounds, node_children=children, faces=jnp.asarray(faces_sorted),
+            triangles=TriangleTable(coords=coords, prim=prim),
+            node_bounds=bounds, node_children=children, faces=faces_sorted,
             leaf_rows=leaf_rows, levels=levels, num_vertices=num_vertices,
             stack_size=stack_size, leaf_size=leaf_size, info=info,
         )

@@ -27,7 +27,7 @@ import numpy as np
 
 __all__ = ["build_topology", "morton_codes"]
 
-LARGE_CLUSTER = 64
+LARGE_CLUSTER = 8
 SMALL_CLUSTER = 2
 _BITS = 21  # per axis: 63-bit codes
 
@@ -130,9 +130,15 @@ def _best_splits(lo, hi, cent, weight, counts, bins, trav_cost, leaf_size):
 
     left_n = np.cumsum(cnt, axis=1)[:, :-1]
     right_n = left_n[:, -1:] + cnt[:, -1:] - left_n
-    left_a = area(np.minimum.accumulate(blo, axis=2), np.maximum.accumulate(bhi, axis=2))[:, :-1]
-    rlo = np.minimum.accumulate(blo[:, :, ::-1], axis=2)[:, :, ::-1]
-    rhi = np.maximum.accumulate(bhi[:, :, ::-1], axis=2)[:, :, ::-1]
+    # Prefix and suffix boxes by one elementwise step per bin (an accumulate along a
+    # middle axis, or over a reversed view, is many times slower).
+    llo, lhi, rlo, rhi = blo.copy(), bhi.copy(), blo, bhi
+    for j in range(1, bins):
+        np.minimum(llo[:, :, j - 1], llo[:, :, j], out=llo[:, :, j])
+        np.maximum(lhi[:, :, j - 1], lhi[:, :, j], out=lhi[:, :, j])
+        np.minimum(rlo[:, :, bins - j], rlo[:, :, bins - j - 1], out=rlo[:, :, bins - j - 1])
+        np.maximum(rhi[:, :, bins - j], rhi[:, :, bins - j - 1], out=rhi[:, :, bins - j - 1])
+    left_a = area(llo, lhi)[:, :-1]
     right_a = area(rlo[:, :, 1:], rhi[:, :, 1:])
     cost = left_n * left_a + right_n * right_a  # (3, bins - 1, k)
     cost = np.where((left_n > 0) & (right_n > 0), cost, np.inf).transpose(2, 0, 1).reshape(k, -1)
@@ -235,29 +241,62 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
     return perm, np.concatenate(leaves), np.concatenate(sah_leaves or [np.zeros(0, np.int64)])
 
 
-def _split_pairs(nodes: _Nodes, lo, hi, leaf_ids, sorted_first, tri_start, tri_count, leaf_size,
-                 trav_cost):
-    """Per small cluster of two triangles: one leaf, or two leaves of one triangle each
-    where the SAH prefers that (or the leaf size demands it).
+def _sweep_stage(nodes: _Nodes, lo, hi, ids, start, count, depth, leaf_size, trav_cost):
+    """Split nodes ``ids`` (ranges ``start, count`` of triangles ``lo, hi`` in their
+    final order) top-down, each at the position of its range that the SAH likes best,
+    until the SAH or a single triangle makes a leaf and no leaf holds more than
+    ``leaf_size`` triangles.
 
-    ``sorted_first``: each cluster's first triangle in the Morton order of ``lo, hi``;
-    ``tri_start``: its first row in the final order."""
-    pair = np.flatnonzero(tri_count == 2)
-    if not pair.size:
-        return
-    first = sorted_first[pair]
-    a_lo, a_hi, b_lo, b_hi = lo[first], hi[first], lo[first + 1], hi[first + 1]
-    node_area = _area(np.minimum(a_lo, b_lo), np.maximum(a_hi, b_hi))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        split_cost = trav_cost + np.where(node_area > 0, (_area(a_lo, a_hi) + _area(b_lo, b_hi)) / node_area, 2)
-    s = pair[(leaf_size < 2) | (split_cost < 2)]
-    if not s.size:
-        return
-    depth = np.concatenate(nodes.depth)
-    st = tri_start[s]
-    child_ids = nodes.add(np.stack([st, st + 1], axis=1).ravel(), np.ones(2 * s.size, np.int64),
-                          np.repeat(depth[leaf_ids[s]] + 1, 2))
-    nodes.link(leaf_ids[s], child_ids[::2])
+    The triangles never move: a node's children are the two halves of its range. Per
+    level, nodes are grouped by size (``S`` up to a power of two); a group's boxes are
+    gathered into ``(S, k, 3)`` arrays, so the prefix and suffix boxes over a node's
+    range are ``S`` elementwise steps over all ``k`` nodes at once.
+    """
+    n = lo.shape[0]
+    while ids.size:
+        split = count > 1
+        ids, start, count, depth = ids[split], start[split], count[split], depth[split]
+        if not ids.size:
+            break
+        cut = np.empty(ids.size, np.int64)  # left child's size; 0: the node stays a leaf
+        size_class = np.ceil(np.log2(count)).astype(np.int64)
+        for cls in np.unique(size_class):
+            sel = np.flatnonzero(size_class == cls)
+            cnt = count[sel]
+            s = int(cnt.max())
+            pos = np.arange(s)[:, None]
+            valid = pos < cnt  # (S, k)
+            rows = np.minimum(start[sel] + pos, n - 1)
+            g_lo = np.where(valid[..., None], lo[rows], np.inf)  # (S, k, 3)
+            g_hi = np.where(valid[..., None], hi[rows], -np.inf)
+            p_lo, p_hi, q_lo, q_hi = g_lo.copy(), g_hi.copy(), g_lo.copy(), g_hi.copy()
+            for j in range(1, s):  # prefix boxes, then suffix boxes
+                np.minimum(p_lo[j - 1], p_lo[j], out=p_lo[j])
+                np.maximum(p_hi[j - 1], p_hi[j], out=p_hi[j])
+                np.minimum(q_lo[s - j], q_lo[s - j - 1], out=q_lo[s - j - 1])
+                np.maximum(q_hi[s - j], q_hi[s - j - 1], out=q_hi[s - j - 1])
+            left_n = np.arange(1, s, dtype=np.float32)[:, None]
+            right_n = cnt.astype(np.float32) - left_n
+            cost = left_n * _area(p_lo[:-1], p_hi[:-1]) + right_n * _area(q_lo[1:], q_hi[1:])
+            cost = np.where(right_n > 0, cost, np.inf)  # (S - 1, k)
+            best = cost.argmin(axis=0)
+            best_cost = cost[best, np.arange(sel.size)]
+            last = cnt - 1
+            node_area = _area(p_lo[last, np.arange(sel.size)], p_hi[last, np.arange(sel.size)])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                split_cost = trav_cost + np.where(node_area > 0, best_cost / node_area, cnt)
+            leaf = (cnt <= leaf_size) & (cnt <= split_cost)
+            cut[sel] = np.where(leaf, 0, best + 1)
+        keep = cut > 0
+        ids, start, count, depth, cut = ids[keep], start[keep], count[keep], depth[keep], cut[keep]
+        if not ids.size:
+            break
+        child_start = np.stack([start, start + cut], axis=1).ravel()
+        child_count = np.stack([cut, count - cut], axis=1).ravel()
+        child_depth = np.repeat(depth + 1, 2)
+        child_ids = nodes.add(child_start, child_count, child_depth)
+        nodes.link(ids, child_ids[::2])
+        ids, start, count, depth = child_ids, child_start, child_count, child_depth
 
 
 def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
@@ -267,7 +306,7 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     Args:
       lo, hi: ``(F, 3)`` triangle boxes.
       leaf_size: most triangles per leaf.
-      bins: SAH bins per axis.
+      bins: SAH bins per axis (top levels).
       trav_cost: a traversal step's cost relative to a triangle test.
 
     Returns ``(order, nodes)`` as ``bvh._build_topology``: the triangle order (leaves
@@ -275,61 +314,40 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     leaves; node 0 is the root).
     """
     n = lo.shape[0]
-    code = morton_codes(0.5 * (lo + hi))
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    code = morton_codes(0.5 * (lo32 + hi32))
     order = np.argsort(code)
     code = code[order]
-    lo32 = np.take(lo, order, axis=0).astype(np.float32)
-    hi32 = np.take(hi, order, axis=0).astype(np.float32)
-    small_size = min(int(leaf_size), SMALL_CLUSTER)
-    small = _cell_clusters(code, small_size)  # starts, in Morton order
-    small_count = np.diff(np.r_[small, n])
-    s_lo = np.minimum.reduceat(lo32, small, axis=0)
-    s_hi = np.maximum.reduceat(hi32, small, axis=0)
-    # Large clusters: cells of small clusters (by the code of their first triangle).
-    large = _cell_clusters(code[small], max(LARGE_CLUSTER // max(small_size, 1), 2))
-    large_count = np.diff(np.r_[large, small.size])
-    large_w = np.add.reduceat(small_count, large)
-    g_lo = np.minimum.reduceat(s_lo, large, axis=0)
-    g_hi = np.maximum.reduceat(s_hi, large, axis=0)
+    lo32, hi32 = lo32[order], hi32[order]
+    # Clusters: Morton cells of at most LARGE_CLUSTER triangles, in Morton order.
+    large = _cell_clusters(code, LARGE_CLUSTER)
+    del code
+    large_count = np.diff(np.r_[large, n])
+    g_lo = np.minimum.reduceat(lo32, large, axis=0)
+    g_hi = np.maximum.reduceat(hi32, large, axis=0)
 
     nodes = _Nodes()
     root = nodes.add(np.zeros(1, np.int64), np.array([large.size]), np.zeros(1, np.int64))
-    # Stage 1: SAH over large clusters.
-    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, large_w.astype(np.float64), root,
+    # Top levels: binned SAH over the clusters, down to single clusters.
+    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, large_count.astype(np.float64), root,
                                      np.zeros(1, np.int64), np.array([large.size]),
                                      np.zeros(1, np.int64), bins, trav_cost, 0)
-    n1 = nodes.size
-    # Stage-1 ranges (in large clusters) to ranges of small clusters, in the new order.
-    cum_s = np.r_[0, np.cumsum(large_count[perm_g])]
-    small_perm = np.repeat(large[perm_g], large_count[perm_g]) + \
-        np.arange(small.size) - np.repeat(cum_s[:-1], large_count[perm_g])
+    # Clusters in their new order, triangles in Morton order inside each.
+    cum_t = np.r_[0, np.cumsum(large_count[perm_g])]
+    tri_order = np.repeat(large[perm_g] - cum_t[:-1], large_count[perm_g]) + np.arange(n)
     st = np.concatenate(nodes.start)
     ct = np.concatenate(nodes.count)
-    s_start, s_count = cum_s[st], cum_s[st + ct] - cum_s[st]
-    # Stage 2: SAH over the small clusters of each large cluster.
-    depth = np.concatenate(nodes.depth)
-    perm_s, s_leaves, _ = _sah_stage(
-        nodes, s_lo[small_perm], s_hi[small_perm], small_count[small_perm].astype(np.float64),
-        g_leaves, s_start[g_leaves], s_count[g_leaves], depth[g_leaves], bins, trav_cost, leaf_size)
-    small_final = small_perm[perm_s]
-    cum_t = np.r_[0, np.cumsum(small_count[small_final])]
-    tri_order_sorted = np.repeat(small[small_final], small_count[small_final]) + \
-        np.arange(n) - np.repeat(cum_t[:-1], small_count[small_final])
-    # Node ranges in triangles: stage-1 nodes via small-cluster ranges, stage-2 directly.
-    st = np.concatenate(nodes.start)
-    ct = np.concatenate(nodes.count)
-    st[:n1], ct[:n1] = s_start, s_count
     t_start, t_count = cum_t[st], cum_t[st + ct] - cum_t[st]
     nodes.start, nodes.count = [t_start], [t_count]
-    # Stage 3: one leaf or two inside each small cluster (triangles in sorted order).
-    sorted_start = small[small_final][np.searchsorted(cum_t[:-1], t_start[s_leaves])]
-    _split_pairs(nodes, lo32, hi32, s_leaves, sorted_start, t_start[s_leaves], t_count[s_leaves],
-                 leaf_size, trav_cost)
+    depth = np.concatenate(nodes.depth)
+    # Bottom levels: SAH sweeps over the Morton order inside each cluster.
+    _sweep_stage(nodes, lo32[tri_order], hi32[tri_order], g_leaves, t_start[g_leaves],
+                 t_count[g_leaves], depth[g_leaves], leaf_size, trav_cost)
     start = np.concatenate(nodes.start)
     count = np.concatenate(nodes.count)
     left = np.full(nodes.size, -1, np.int64)
     for parent, l_ids in zip(nodes.parent, nodes.left):
         left[parent] = l_ids
     right = np.where(left >= 0, left + 1, -1)
-    return order[tri_order_sorted], dict(start=start, count=count, left=left, right=right,
-                                         depth=np.concatenate(nodes.depth))
+    return order[tri_order], dict(start=start, count=count, left=left, right=right,
+                                  depth=np.concatenate(nodes.depth))
