@@ -234,19 +234,17 @@ def _flatten(nodes: dict, leaf_size: int):
         rows = np.full((1, 2, leaf_size), -1, dtype=np.int32)
         rows[0, 0, : nodes["count"][0]] = np.arange(nodes["count"][0])
         return children, rows, np.zeros(1, dtype=np.int64), np.full(1, -1, np.int64)
-    # Subtree sizes in internal nodes, children before parents (breadth-first ids grow
-    # with depth, so a reverse sweep sees children first).
-    size = internal.astype(np.int64)
-    parent_of = np.empty_like(left)
-    parent_of[left[internal]] = np.flatnonzero(internal)
-    parent_of[right[internal]] = np.flatnonzero(internal)
-    for d in range(int(nodes["depth"].max()), 0, -1):
-        at = np.flatnonzero(nodes["depth"] == d)
-        np.add.at(size, parent_of[at], size[at])
+    # Internal nodes grouped by depth, once (one sort instead of a pass per depth).
+    ids = np.flatnonzero(internal)
+    by_depth = ids[np.argsort(nodes["depth"][ids], kind="stable")]
+    groups = np.split(by_depth, np.flatnonzero(np.diff(nodes["depth"][by_depth])) + 1)
+    # Internal nodes per subtree, deepest first; then depth-first numbers top-down.
+    size = np.zeros(left.shape, np.int64)
+    for at in groups[::-1]:
+        size[at] = 1 + size[left[at]] + size[right[at]]
     dfs = np.full(left.shape, -1, dtype=np.int64)
     dfs[0] = 0
-    for d in range(int(nodes["depth"].max())):
-        at = np.flatnonzero((nodes["depth"] == d) & internal)
+    for at in groups:
         lft, rgt = left[at], right[at]
         dfs[lft] = np.where(internal[lft], dfs[at] + 1, -1)
         dfs[rgt] = np.where(internal[rgt], dfs[at] + 1 + size[lft], -1)
@@ -401,8 +399,8 @@ class BVH(Accelerator):
             order, nodes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
         del tri_lo, tri_hi
         children, leaf_rows, depth, node = _flatten(nodes, int(leaf_size))
-        levels = tuple(np.flatnonzero(depth == d).astype(np.int32)
-                       for d in range(int(depth.max()), -1, -1))
+        by_depth = np.argsort(-depth, kind="stable").astype(np.int32)  # deepest first
+        levels = tuple(np.split(by_depth, np.flatnonzero(np.diff(depth[by_depth])) + 1))
         faces_sorted = np.take(faces, order, axis=0).astype(np.int32)
         bvh = cls._assemble(
             np.asarray(mesh.vertices), faces_sorted, order.astype(np.int32), children, leaf_rows,

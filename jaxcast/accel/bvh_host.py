@@ -27,8 +27,8 @@ import numpy as np
 
 __all__ = ["build_topology", "morton_codes"]
 
-LARGE_CLUSTER = 8
-SMALL_CLUSTER = 2
+GROUP = 8  # most triangles in a group of cells
+CELL = 8  # most triangles in a cell
 _BITS = 21  # per axis: 63-bit codes
 
 
@@ -241,62 +241,69 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
     return perm, np.concatenate(leaves), np.concatenate(sah_leaves or [np.zeros(0, np.int64)])
 
 
-def _sweep_stage(nodes: _Nodes, lo, hi, ids, start, count, depth, leaf_size, trav_cost):
-    """Split nodes ``ids`` (ranges ``start, count`` of triangles ``lo, hi`` in their
-    final order) top-down, each at the position of its range that the SAH likes best,
-    until the SAH or a single triangle makes a leaf and no leaf holds more than
-    ``leaf_size`` triangles.
+def _cluster_trees(nodes: _Nodes, lo, hi, ids, start, count, depth, size, leaf_size, trav_cost):
+    """Below nodes ``ids``, each over a cluster of at most ``size`` triangles (range
+    ``start, count`` of ``lo, hi`` in their final order): the tree of least SAH cost
+    among all trees whose nodes are contiguous ranges of the cluster's order.
 
-    The triangles never move: a node's children are the two halves of its range. Per
-    level, nodes are grouped by size (``S`` up to a power of two); a group's boxes are
-    gathered into ``(S, k, 3)`` arrays, so the prefix and suffix boxes over a node's
-    range are ``S`` elementwise steps over all ``k`` nodes at once.
+    Interval dynamic programming, vectorized over the clusters: ``cost[i, m]`` is the
+    least cost of a subtree over the ``m`` triangles from position ``i``:
+    ``A * m`` as one leaf (``m <= leaf_size``), or ``trav_cost * A`` plus the best
+    ``cost[i, l] + cost[i + l, m - l]``. About ``size**2 / 2`` elementwise steps over all
+    clusters; the triangles never move.
     """
+    c = ids.size
+    if not c:
+        return
     n = lo.shape[0]
+    pos = np.arange(size)[:, None]
+    rows = start + np.minimum(pos, count - 1)  # (size, C); past the end: repeat the last
+    t_lo, t_hi = lo[rows], hi[rows]  # (size, C, 3)
+    area = np.empty((size, size + 1, c), np.float32)  # [i, m]: range of m from i
+    for i in range(size):
+        b_lo, b_hi = t_lo[i].copy(), t_hi[i].copy()
+        area[i, 1] = _area(b_lo, b_hi)
+        for m in range(2, size - i + 1):
+            np.minimum(b_lo, t_lo[i + m - 1], out=b_lo)
+            np.maximum(b_hi, t_hi[i + m - 1], out=b_hi)
+            area[i, m] = _area(b_lo, b_hi)
+    del t_lo, t_hi
+    cost = np.full((size, size + 1, c), np.inf, np.float32)
+    choice = np.zeros((size, size + 1, c), np.int8)  # left size; 0: leaf
+    cost[:, 1] = area[:, 1]
+    for m in range(2, size + 1):
+        k = size - m + 1  # ranges of m triangles start at 0 .. k - 1
+        best = np.full((k, c), np.inf, np.float32)
+        pick = np.zeros((k, c), np.int8)
+        for left in range(1, m):
+            split = cost[:k, left] + cost[left:left + k, m - left]
+            better = split < best
+            best[better] = split[better]
+            pick[better] = left
+        best += trav_cost * area[:k, m]
+        if m <= leaf_size:
+            leaf = area[:k, m] * m <= best
+            best[leaf] = (area[:k, m] * m)[leaf]
+            pick[leaf] = 0
+        cost[:k, m], choice[:k, m] = best, pick
+    del cost, area
+    # Emit the chosen trees top-down, all clusters at once.
+    clus, first, m = np.arange(c), np.zeros(c, np.int64), count.astype(np.int64)
     while ids.size:
-        split = count > 1
-        ids, start, count, depth = ids[split], start[split], count[split], depth[split]
+        left = choice[first, m, clus].astype(np.int64)
+        go = left > 0
+        ids, clus, first, m, depth = ids[go], clus[go], first[go], m[go], depth[go]
+        left = left[go]
         if not ids.size:
             break
-        cut = np.empty(ids.size, np.int64)  # left child's size; 0: the node stays a leaf
-        size_class = np.ceil(np.log2(count)).astype(np.int64)
-        for cls in np.unique(size_class):
-            sel = np.flatnonzero(size_class == cls)
-            cnt = count[sel]
-            s = int(cnt.max())
-            pos = np.arange(s)[:, None]
-            valid = pos < cnt  # (S, k)
-            rows = np.minimum(start[sel] + pos, n - 1)
-            g_lo = np.where(valid[..., None], lo[rows], np.inf)  # (S, k, 3)
-            g_hi = np.where(valid[..., None], hi[rows], -np.inf)
-            p_lo, p_hi, q_lo, q_hi = g_lo.copy(), g_hi.copy(), g_lo.copy(), g_hi.copy()
-            for j in range(1, s):  # prefix boxes, then suffix boxes
-                np.minimum(p_lo[j - 1], p_lo[j], out=p_lo[j])
-                np.maximum(p_hi[j - 1], p_hi[j], out=p_hi[j])
-                np.minimum(q_lo[s - j], q_lo[s - j - 1], out=q_lo[s - j - 1])
-                np.maximum(q_hi[s - j], q_hi[s - j - 1], out=q_hi[s - j - 1])
-            left_n = np.arange(1, s, dtype=np.float32)[:, None]
-            right_n = cnt.astype(np.float32) - left_n
-            cost = left_n * _area(p_lo[:-1], p_hi[:-1]) + right_n * _area(q_lo[1:], q_hi[1:])
-            cost = np.where(right_n > 0, cost, np.inf)  # (S - 1, k)
-            best = cost.argmin(axis=0)
-            best_cost = cost[best, np.arange(sel.size)]
-            last = cnt - 1
-            node_area = _area(p_lo[last, np.arange(sel.size)], p_hi[last, np.arange(sel.size)])
-            with np.errstate(invalid="ignore", divide="ignore"):
-                split_cost = trav_cost + np.where(node_area > 0, best_cost / node_area, cnt)
-            leaf = (cnt <= leaf_size) & (cnt <= split_cost)
-            cut[sel] = np.where(leaf, 0, best + 1)
-        keep = cut > 0
-        ids, start, count, depth, cut = ids[keep], start[keep], count[keep], depth[keep], cut[keep]
-        if not ids.size:
-            break
-        child_start = np.stack([start, start + cut], axis=1).ravel()
-        child_count = np.stack([cut, count - cut], axis=1).ravel()
-        child_depth = np.repeat(depth + 1, 2)
-        child_ids = nodes.add(child_start, child_count, child_depth)
+        c_first = np.stack([first, first + left], axis=1).ravel()
+        c_m = np.stack([left, m - left], axis=1).ravel()
+        c_clus = np.repeat(clus, 2)
+        c_depth = np.repeat(depth + 1, 2)
+        child_ids = nodes.add(start[c_clus] + c_first, c_m, c_depth)
         nodes.link(ids, child_ids[::2])
-        ids, start, count, depth = child_ids, child_start, child_count, child_depth
+        ids, clus, first, m, depth = child_ids, c_clus, c_first, c_m, c_depth
+    assert n >= 0
 
 
 def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
@@ -319,30 +326,48 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     order = np.argsort(code)
     code = code[order]
     lo32, hi32 = lo32[order], hi32[order]
-    # Clusters: Morton cells of at most LARGE_CLUSTER triangles, in Morton order.
-    large = _cell_clusters(code, LARGE_CLUSTER)
+    # Cells: Morton cells of at most CELL triangles; groups: cells of at most
+    # GROUP // CELL cells (by the code of their first triangle). Both in Morton order.
+    cell = _cell_clusters(code, CELL)
+    cell_count = np.diff(np.r_[cell, n])
+    group = _cell_clusters(code[cell], GROUP // CELL)  # GROUP == CELL: one cell each
     del code
-    large_count = np.diff(np.r_[large, n])
-    g_lo = np.minimum.reduceat(lo32, large, axis=0)
-    g_hi = np.maximum.reduceat(hi32, large, axis=0)
+    group_count = np.diff(np.r_[group, cell.size])
+    c_lo = np.minimum.reduceat(lo32, cell, axis=0)
+    c_hi = np.maximum.reduceat(hi32, cell, axis=0)
+    g_lo = np.minimum.reduceat(c_lo, group, axis=0)
+    g_hi = np.maximum.reduceat(c_hi, group, axis=0)
+    g_w = np.add.reduceat(cell_count, group).astype(np.float64)
 
     nodes = _Nodes()
-    root = nodes.add(np.zeros(1, np.int64), np.array([large.size]), np.zeros(1, np.int64))
-    # Top levels: binned SAH over the clusters, down to single clusters.
-    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, large_count.astype(np.float64), root,
-                                     np.zeros(1, np.int64), np.array([large.size]),
-                                     np.zeros(1, np.int64), bins, trav_cost, 0)
-    # Clusters in their new order, triangles in Morton order inside each.
-    cum_t = np.r_[0, np.cumsum(large_count[perm_g])]
-    tri_order = np.repeat(large[perm_g] - cum_t[:-1], large_count[perm_g]) + np.arange(n)
-    st = np.concatenate(nodes.start)
-    ct = np.concatenate(nodes.count)
+    zero = np.zeros(1, np.int64)
+    root = nodes.add(zero, np.array([group.size]), zero)
+    # Top levels: binned SAH over the groups, down to single groups.
+    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, g_w, root, zero, np.array([group.size]),
+                                     zero, bins, trav_cost, 0)
+    # Node ranges in groups to ranges in cells (groups in their new order).
+    cum_c = np.r_[0, np.cumsum(group_count[perm_g])]
+    cell_perm = np.repeat(group[perm_g] - cum_c[:-1], group_count[perm_g]) + np.arange(cell.size)
+    st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
+    c_start, c_count = cum_c[st], cum_c[st + ct] - cum_c[st]
+    nodes.start, nodes.count = [c_start], [c_count]
+    depth = np.concatenate(nodes.depth)
+    # Middle levels: binned SAH over the cells of each group, down to single cells.
+    perm_c, c_leaves, _ = _sah_stage(
+        nodes, c_lo[cell_perm], c_hi[cell_perm], cell_count[cell_perm].astype(np.float64),
+        g_leaves, c_start[g_leaves], c_count[g_leaves], depth[g_leaves], bins, trav_cost, 0)
+    cell_final = cell_perm[perm_c]
+    # Node ranges in cells to ranges in triangles; triangles in Morton order in a cell.
+    cum_t = np.r_[0, np.cumsum(cell_count[cell_final])]
+    tri_order = np.repeat(cell[cell_final] - cum_t[:-1], cell_count[cell_final]) + np.arange(n)
+    st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
     t_start, t_count = cum_t[st], cum_t[st + ct] - cum_t[st]
     nodes.start, nodes.count = [t_start], [t_count]
+    g_leaves = c_leaves
     depth = np.concatenate(nodes.depth)
-    # Bottom levels: SAH sweeps over the Morton order inside each cluster.
-    _sweep_stage(nodes, lo32[tri_order], hi32[tri_order], g_leaves, t_start[g_leaves],
-                 t_count[g_leaves], depth[g_leaves], leaf_size, trav_cost)
+    # Bottom levels: inside each cell, the best tree over its Morton order.
+    _cluster_trees(nodes, lo32[tri_order], hi32[tri_order], g_leaves, t_start[g_leaves],
+                   t_count[g_leaves], depth[g_leaves], int(cell_count.max()), leaf_size, trav_cost)
     start = np.concatenate(nodes.start)
     count = np.concatenate(nodes.count)
     left = np.full(nodes.size, -1, np.int64)
