@@ -1,20 +1,18 @@
-"""Fast host BVH build: binned SAH over Morton clusters, in NumPy.
+"""Fast host BVH build: binned SAH over Morton cells, least-SAH trees inside them, in NumPy.
 
 A top-down binned SAH build touches every triangle once per tree level (20 to 25
 levels for a million triangles), and NumPy pays several full-array passes per level.
-This build makes the passes over triangles O(1) instead:
+This build runs its per-level passes over cells of up to eight triangles instead:
 
 1. Sort the triangles once by the 63-bit Morton code of their centroids.
-2. Cut the sorted order into **small clusters** (one Morton cell, at most
-   ``min(leaf_size, 2)`` triangles) and those into **large clusters** (one Morton cell,
-   at most 64 triangles). A cell is a compact box, so a SAH plane rarely wants to cut
-   through one.
-3. Binned SAH (all three axes, ``bins`` bins) over the large clusters, down to single
-   large clusters; then binned SAH over the small clusters inside each of them, down to
-   single small clusters. Both passes see a few clusters instead of the triangles.
-4. Inside each small cluster of two triangles, the SAH's choice between one leaf and
-   two. (Clusters of four with an exact choice among their seven bipartitions made
-   worse trees: 12% higher SAH cost on the bunny against 4% for pairs.)
+2. Cut the sorted order into **cells**: one Morton cell each, at most ``CELL`` (8)
+   triangles. A cell is a compact box, so a SAH plane rarely wants to cut through one.
+3. Binned SAH (all three axes, ``bins`` bins) over the cells, down to single cells
+   (optionally first over groups of cells, ``GROUP > CELL``; on the bunny that made
+   trees of 4% to 8% higher SAH cost for little time, so groups are off).
+4. Inside each cell, the tree of least SAH cost among those whose nodes are contiguous
+   ranges of the cell's Morton order, by interval dynamic programming vectorized over
+   all cells (leaf or split decided by the same cost).
 
 Every node covers a contiguous range of the final triangle order, so node boxes are
 computed bottom-up from the leaves, once. Bin boxes and areas only rank candidate
@@ -255,42 +253,38 @@ def _cluster_trees(nodes: _Nodes, lo, hi, ids, start, count, depth, size, leaf_s
     c = ids.size
     if not c:
         return
-    n = lo.shape[0]
     pos = np.arange(size)[:, None]
     rows = start + np.minimum(pos, count - 1)  # (size, C); past the end: repeat the last
     t_lo, t_hi = lo[rows], hi[rows]  # (size, C, 3)
-    area = np.empty((size, size + 1, c), np.float32)  # [i, m]: range of m from i
-    for i in range(size):
-        b_lo, b_hi = t_lo[i].copy(), t_hi[i].copy()
-        area[i, 1] = _area(b_lo, b_hi)
-        for m in range(2, size - i + 1):
-            np.minimum(b_lo, t_lo[i + m - 1], out=b_lo)
-            np.maximum(b_hi, t_hi[i + m - 1], out=b_hi)
-            area[i, m] = _area(b_lo, b_hi)
-    del t_lo, t_hi
-    cost = np.full((size, size + 1, c), np.inf, np.float32)
-    choice = np.zeros((size, size + 1, c), np.int8)  # left size; 0: leaf
-    cost[:, 1] = area[:, 1]
+    # Ranges of m triangles from position i, for every i at once: row off[m] + i.
+    off = np.r_[0, 0, np.cumsum(np.arange(size, 0, -1))]
+    area = np.empty((off[-1], c), np.float32)
+    cost = np.empty((off[-1], c), np.float32)
+    choice = np.zeros((off[-1], c), np.int8)  # left child's size; 0: one leaf
+    b_lo, b_hi = t_lo.copy(), t_hi.copy()
+    area[off[1]:off[2]] = cost[off[1]:off[2]] = _area(b_lo, b_hi)
     for m in range(2, size + 1):
         k = size - m + 1  # ranges of m triangles start at 0 .. k - 1
+        b_lo, b_hi = np.minimum(b_lo[:k], t_lo[m - 1:]), np.maximum(b_hi[:k], t_hi[m - 1:])
+        a_m = area[off[m]:off[m + 1]] = _area(b_lo, b_hi)
         best = np.full((k, c), np.inf, np.float32)
         pick = np.zeros((k, c), np.int8)
         for left in range(1, m):
-            split = cost[:k, left] + cost[left:left + k, m - left]
-            better = split < best
-            best[better] = split[better]
-            pick[better] = left
-        best += trav_cost * area[:k, m]
+            split = cost[off[left]:off[left] + k] + cost[off[m - left] + left:off[m - left] + left + k]
+            np.copyto(pick, np.int8(left), where=split < best)
+            np.minimum(best, split, out=best)
+        best += trav_cost * a_m
         if m <= leaf_size:
-            leaf = area[:k, m] * m <= best
-            best[leaf] = (area[:k, m] * m)[leaf]
-            pick[leaf] = 0
-        cost[:k, m], choice[:k, m] = best, pick
-    del cost, area
+            leaf_cost = a_m * m
+            leaf = leaf_cost <= best
+            np.copyto(pick, np.int8(0), where=leaf)
+            np.minimum(best, leaf_cost, out=best)
+        cost[off[m]:off[m + 1]], choice[off[m]:off[m + 1]] = best, pick
+    del cost, area, t_lo, t_hi, b_lo, b_hi
     # Emit the chosen trees top-down, all clusters at once.
     clus, first, m = np.arange(c), np.zeros(c, np.int64), count.astype(np.int64)
     while ids.size:
-        left = choice[first, m, clus].astype(np.int64)
+        left = choice[off[m] + first, clus].astype(np.int64)
         go = left > 0
         ids, clus, first, m, depth = ids[go], clus[go], first[go], m[go], depth[go]
         left = left[go]
@@ -303,7 +297,6 @@ def _cluster_trees(nodes: _Nodes, lo, hi, ids, start, count, depth, size, leaf_s
         child_ids = nodes.add(start[c_clus] + c_first, c_m, c_depth)
         nodes.link(ids, child_ids[::2])
         ids, clus, first, m, depth = child_ids, c_clus, c_first, c_m, c_depth
-    assert n >= 0
 
 
 def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
