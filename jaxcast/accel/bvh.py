@@ -211,6 +211,13 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     return order, nodes
 
 
+def _triangle_boxes(coords: np.ndarray):
+    """``(F, 3)`` lo and hi of ``(F, 9)`` triangle rows (elementwise: a reduction over
+    a length-3 middle axis is several times slower in NumPy)."""
+    a, b, c = coords[:, 0:3], coords[:, 3:6], coords[:, 6:9]
+    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+
+
 def _flatten(nodes: dict, leaf_size: int):
     """Depth-first numbering of internal nodes and their child codes.
 
@@ -228,19 +235,17 @@ def _flatten(nodes: dict, leaf_size: int):
         rows = np.full((1, 2, leaf_size), -1, dtype=np.int32)
         rows[0, 0, : nodes["count"][0]] = np.arange(nodes["count"][0])
         return children, rows, np.zeros(1, dtype=np.int64), np.full(1, -1, np.int64)
-    # Subtree sizes in internal nodes, children before parents (breadth-first ids grow
-    # with depth, so a reverse sweep sees children first).
-    size = internal.astype(np.int64)
-    parent_of = np.empty_like(left)
-    parent_of[left[internal]] = np.flatnonzero(internal)
-    parent_of[right[internal]] = np.flatnonzero(internal)
-    for d in range(int(nodes["depth"].max()), 0, -1):
-        at = np.flatnonzero(nodes["depth"] == d)
-        np.add.at(size, parent_of[at], size[at])
+    # Internal nodes grouped by depth, once (one sort instead of a pass per depth).
+    ids = np.flatnonzero(internal)
+    by_depth = ids[np.argsort(nodes["depth"][ids], kind="stable")]
+    groups = np.split(by_depth, np.flatnonzero(np.diff(nodes["depth"][by_depth])) + 1)
+    # Internal nodes per subtree, deepest first; then depth-first numbers top-down.
+    size = np.zeros(left.shape, np.int64)
+    for at in groups[::-1]:
+        size[at] = 1 + size[left[at]] + size[right[at]]
     dfs = np.full(left.shape, -1, dtype=np.int64)
     dfs[0] = 0
-    for d in range(int(nodes["depth"].max())):
-        at = np.flatnonzero((nodes["depth"] == d) & internal)
+    for at in groups:
         lft, rgt = left[at], right[at]
         dfs[lft] = np.where(internal[lft], dfs[at] + 1, -1)
         dfs[rgt] = np.where(internal[rgt], dfs[at] + 1 + size[lft], -1)
@@ -271,8 +276,7 @@ def _host_bounds(coords: np.ndarray, nodes: dict, node: np.ndarray) -> np.ndarra
     level: leaf boxes by one segmented reduction over the leaves' ranges, internal boxes
     bottom-up from their children.
     """
-    pts = coords.reshape(-1, 3, 3)
-    tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
+    tri_lo, tri_hi = _triangle_boxes(coords)
     left, right = nodes["left"], nodes["right"]
     n = left.size
     box_lo = np.empty((n, 3), coords.dtype)
@@ -390,17 +394,15 @@ class BVH(Accelerator):
         t0 = time.perf_counter()
         verts = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces)
-        pts = np.take(verts, faces.ravel(), axis=0).reshape(-1, 3, 3)  # (F, 3, 3)
-        tri_lo, tri_hi = pts.min(axis=1), pts.max(axis=1)
-        del pts
+        tri_lo, tri_hi = _triangle_boxes(np.take(verts, faces.ravel(), axis=0).reshape(-1, 9))
         if method == "sah":
             order, nodes = _build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
         else:
             order, nodes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
         del tri_lo, tri_hi
         children, leaf_rows, depth, node = _flatten(nodes, int(leaf_size))
-        levels = tuple(np.flatnonzero(depth == d).astype(np.int32)
-                       for d in range(int(depth.max()), -1, -1))
+        by_depth = np.argsort(-depth, kind="stable").astype(np.int32)  # deepest first
+        levels = tuple(np.split(by_depth, np.flatnonzero(np.diff(depth[by_depth])) + 1))
         faces_sorted = np.take(faces, order, axis=0).astype(np.int32)
         bvh = cls._assemble(
             np.asarray(mesh.vertices), faces_sorted, order.astype(np.int32), children, leaf_rows,
@@ -425,16 +427,15 @@ class BVH(Accelerator):
         dtype = float_dtype(vertices)
         coords = np.take(np.asarray(vertices, dtype), faces_sorted.ravel(), axis=0).reshape(-1, 9)
         if nodes is not None:
-            bounds = jnp.asarray(_host_bounds(coords, nodes, node))
+            bounds = _host_bounds(coords, nodes, node)
         else:
-            bounds = jnp.asarray(_refit_bounds(coords, children, leaf_rows, levels, xp=np))
-        coords = jnp.asarray(coords)
-        children = jnp.asarray(children)
-        leaf_rows = jnp.asarray(leaf_rows)
-        levels = tuple(jnp.asarray(ids) for ids in levels)
+            bounds = _refit_bounds(coords, children, leaf_rows, levels, xp=np)
+        # device_put, not jnp.asarray: the latter compiles a copy per array shape.
+        coords, bounds, children, leaf_rows, prim, faces_sorted, levels = jax.device_put(
+            (coords, bounds, children, leaf_rows, prim, faces_sorted, tuple(levels)))
         return cls(
-            triangles=TriangleTable(coords=coords, prim=jnp.asarray(prim)),
-            node_bounds=bounds, node_children=children, faces=jnp.asarray(faces_sorted),
+            triangles=TriangleTable(coords=coords, prim=prim),
+            node_bounds=bounds, node_children=children, faces=faces_sorted,
             leaf_rows=leaf_rows, levels=levels, num_vertices=num_vertices,
             stack_size=stack_size, leaf_size=leaf_size, info=info,
         )

@@ -1,20 +1,18 @@
-"""Fast host BVH build: binned SAH over Morton clusters, in NumPy.
+"""Fast host BVH build: binned SAH over Morton cells, least-SAH trees inside them, in NumPy.
 
 A top-down binned SAH build touches every triangle once per tree level (20 to 25
 levels for a million triangles), and NumPy pays several full-array passes per level.
-This build makes the passes over triangles O(1) instead:
+This build runs its per-level passes over cells of up to eight triangles instead:
 
 1. Sort the triangles once by the 63-bit Morton code of their centroids.
-2. Cut the sorted order into **small clusters** (one Morton cell, at most
-   ``min(leaf_size, 2)`` triangles) and those into **large clusters** (one Morton cell,
-   at most 64 triangles). A cell is a compact box, so a SAH plane rarely wants to cut
-   through one.
-3. Binned SAH (all three axes, ``bins`` bins) over the large clusters, down to single
-   large clusters; then binned SAH over the small clusters inside each of them, down to
-   single small clusters. Both passes see a few clusters instead of the triangles.
-4. Inside each small cluster of two triangles, the SAH's choice between one leaf and
-   two. (Clusters of four with an exact choice among their seven bipartitions made
-   worse trees: 12% higher SAH cost on the bunny against 4% for pairs.)
+2. Cut the sorted order into **cells**: one Morton cell each, at most ``CELL`` (8)
+   triangles. A cell is a compact box, so a SAH plane rarely wants to cut through one.
+3. Binned SAH (all three axes, ``bins`` bins) over the cells, down to single cells
+   (optionally first over groups of cells, ``GROUP > CELL``; on the bunny that made
+   trees of 4% to 8% higher SAH cost for little time, so groups are off).
+4. Inside each cell, the tree of least SAH cost among those whose nodes are contiguous
+   ranges of the cell's Morton order, by interval dynamic programming vectorized over
+   all cells (leaf or split decided by the same cost).
 
 Every node covers a contiguous range of the final triangle order, so node boxes are
 computed bottom-up from the leaves, once. Bin boxes and areas only rank candidate
@@ -27,8 +25,8 @@ import numpy as np
 
 __all__ = ["build_topology", "morton_codes"]
 
-LARGE_CLUSTER = 64
-SMALL_CLUSTER = 2
+GROUP = 8  # most triangles in a group of cells
+CELL = 8  # most triangles in a cell
 _BITS = 21  # per axis: 63-bit codes
 
 
@@ -130,9 +128,15 @@ def _best_splits(lo, hi, cent, weight, counts, bins, trav_cost, leaf_size):
 
     left_n = np.cumsum(cnt, axis=1)[:, :-1]
     right_n = left_n[:, -1:] + cnt[:, -1:] - left_n
-    left_a = area(np.minimum.accumulate(blo, axis=2), np.maximum.accumulate(bhi, axis=2))[:, :-1]
-    rlo = np.minimum.accumulate(blo[:, :, ::-1], axis=2)[:, :, ::-1]
-    rhi = np.maximum.accumulate(bhi[:, :, ::-1], axis=2)[:, :, ::-1]
+    # Prefix and suffix boxes by one elementwise step per bin (an accumulate along a
+    # middle axis, or over a reversed view, is many times slower).
+    llo, lhi, rlo, rhi = blo.copy(), bhi.copy(), blo, bhi
+    for j in range(1, bins):
+        np.minimum(llo[:, :, j - 1], llo[:, :, j], out=llo[:, :, j])
+        np.maximum(lhi[:, :, j - 1], lhi[:, :, j], out=lhi[:, :, j])
+        np.minimum(rlo[:, :, bins - j], rlo[:, :, bins - j - 1], out=rlo[:, :, bins - j - 1])
+        np.maximum(rhi[:, :, bins - j], rhi[:, :, bins - j - 1], out=rhi[:, :, bins - j - 1])
+    left_a = area(llo, lhi)[:, :-1]
     right_a = area(rlo[:, :, 1:], rhi[:, :, 1:])
     cost = left_n * left_a + right_n * right_a  # (3, bins - 1, k)
     cost = np.where((left_n > 0) & (right_n > 0), cost, np.inf).transpose(2, 0, 1).reshape(k, -1)
@@ -235,29 +239,64 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
     return perm, np.concatenate(leaves), np.concatenate(sah_leaves or [np.zeros(0, np.int64)])
 
 
-def _split_pairs(nodes: _Nodes, lo, hi, leaf_ids, sorted_first, tri_start, tri_count, leaf_size,
-                 trav_cost):
-    """Per small cluster of two triangles: one leaf, or two leaves of one triangle each
-    where the SAH prefers that (or the leaf size demands it).
+def _cluster_trees(nodes: _Nodes, lo, hi, ids, start, count, depth, size, leaf_size, trav_cost):
+    """Below nodes ``ids``, each over a cluster of at most ``size`` triangles (range
+    ``start, count`` of ``lo, hi`` in their final order): the tree of least SAH cost
+    among all trees whose nodes are contiguous ranges of the cluster's order.
 
-    ``sorted_first``: each cluster's first triangle in the Morton order of ``lo, hi``;
-    ``tri_start``: its first row in the final order."""
-    pair = np.flatnonzero(tri_count == 2)
-    if not pair.size:
+    Interval dynamic programming, vectorized over the clusters: ``cost[i, m]`` is the
+    least cost of a subtree over the ``m`` triangles from position ``i``:
+    ``A * m`` as one leaf (``m <= leaf_size``), or ``trav_cost * A`` plus the best
+    ``cost[i, l] + cost[i + l, m - l]``. About ``size**2 / 2`` elementwise steps over all
+    clusters; the triangles never move.
+    """
+    c = ids.size
+    if not c:
         return
-    first = sorted_first[pair]
-    a_lo, a_hi, b_lo, b_hi = lo[first], hi[first], lo[first + 1], hi[first + 1]
-    node_area = _area(np.minimum(a_lo, b_lo), np.maximum(a_hi, b_hi))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        split_cost = trav_cost + np.where(node_area > 0, (_area(a_lo, a_hi) + _area(b_lo, b_hi)) / node_area, 2)
-    s = pair[(leaf_size < 2) | (split_cost < 2)]
-    if not s.size:
-        return
-    depth = np.concatenate(nodes.depth)
-    st = tri_start[s]
-    child_ids = nodes.add(np.stack([st, st + 1], axis=1).ravel(), np.ones(2 * s.size, np.int64),
-                          np.repeat(depth[leaf_ids[s]] + 1, 2))
-    nodes.link(leaf_ids[s], child_ids[::2])
+    pos = np.arange(size)[:, None]
+    rows = start + np.minimum(pos, count - 1)  # (size, C); past the end: repeat the last
+    t_lo, t_hi = lo[rows], hi[rows]  # (size, C, 3)
+    # Ranges of m triangles from position i, for every i at once: row off[m] + i.
+    off = np.r_[0, 0, np.cumsum(np.arange(size, 0, -1))]
+    area = np.empty((off[-1], c), np.float32)
+    cost = np.empty((off[-1], c), np.float32)
+    choice = np.zeros((off[-1], c), np.int8)  # left child's size; 0: one leaf
+    b_lo, b_hi = t_lo.copy(), t_hi.copy()
+    area[off[1]:off[2]] = cost[off[1]:off[2]] = _area(b_lo, b_hi)
+    for m in range(2, size + 1):
+        k = size - m + 1  # ranges of m triangles start at 0 .. k - 1
+        b_lo, b_hi = np.minimum(b_lo[:k], t_lo[m - 1:]), np.maximum(b_hi[:k], t_hi[m - 1:])
+        a_m = area[off[m]:off[m + 1]] = _area(b_lo, b_hi)
+        best = np.full((k, c), np.inf, np.float32)
+        pick = np.zeros((k, c), np.int8)
+        for left in range(1, m):
+            split = cost[off[left]:off[left] + k] + cost[off[m - left] + left:off[m - left] + left + k]
+            np.copyto(pick, np.int8(left), where=split < best)
+            np.minimum(best, split, out=best)
+        best += trav_cost * a_m
+        if m <= leaf_size:
+            leaf_cost = a_m * m
+            leaf = leaf_cost <= best
+            np.copyto(pick, np.int8(0), where=leaf)
+            np.minimum(best, leaf_cost, out=best)
+        cost[off[m]:off[m + 1]], choice[off[m]:off[m + 1]] = best, pick
+    del cost, area, t_lo, t_hi, b_lo, b_hi
+    # Emit the chosen trees top-down, all clusters at once.
+    clus, first, m = np.arange(c), np.zeros(c, np.int64), count.astype(np.int64)
+    while ids.size:
+        left = choice[off[m] + first, clus].astype(np.int64)
+        go = left > 0
+        ids, clus, first, m, depth = ids[go], clus[go], first[go], m[go], depth[go]
+        left = left[go]
+        if not ids.size:
+            break
+        c_first = np.stack([first, first + left], axis=1).ravel()
+        c_m = np.stack([left, m - left], axis=1).ravel()
+        c_clus = np.repeat(clus, 2)
+        c_depth = np.repeat(depth + 1, 2)
+        child_ids = nodes.add(start[c_clus] + c_first, c_m, c_depth)
+        nodes.link(ids, child_ids[::2])
+        ids, clus, first, m, depth = child_ids, c_clus, c_first, c_m, c_depth
 
 
 def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
@@ -267,7 +306,7 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     Args:
       lo, hi: ``(F, 3)`` triangle boxes.
       leaf_size: most triangles per leaf.
-      bins: SAH bins per axis.
+      bins: SAH bins per axis (top levels).
       trav_cost: a traversal step's cost relative to a triangle test.
 
     Returns ``(order, nodes)`` as ``bvh._build_topology``: the triangle order (leaves
@@ -275,61 +314,58 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     leaves; node 0 is the root).
     """
     n = lo.shape[0]
-    code = morton_codes(0.5 * (lo + hi))
+    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
+    code = morton_codes(0.5 * (lo32 + hi32))
     order = np.argsort(code)
     code = code[order]
-    lo32 = np.take(lo, order, axis=0).astype(np.float32)
-    hi32 = np.take(hi, order, axis=0).astype(np.float32)
-    small_size = min(int(leaf_size), SMALL_CLUSTER)
-    small = _cell_clusters(code, small_size)  # starts, in Morton order
-    small_count = np.diff(np.r_[small, n])
-    s_lo = np.minimum.reduceat(lo32, small, axis=0)
-    s_hi = np.maximum.reduceat(hi32, small, axis=0)
-    # Large clusters: cells of small clusters (by the code of their first triangle).
-    large = _cell_clusters(code[small], max(LARGE_CLUSTER // max(small_size, 1), 2))
-    large_count = np.diff(np.r_[large, small.size])
-    large_w = np.add.reduceat(small_count, large)
-    g_lo = np.minimum.reduceat(s_lo, large, axis=0)
-    g_hi = np.maximum.reduceat(s_hi, large, axis=0)
+    lo32, hi32 = lo32[order], hi32[order]
+    # Cells: Morton cells of at most CELL triangles; groups: cells of at most
+    # GROUP // CELL cells (by the code of their first triangle). Both in Morton order.
+    cell = _cell_clusters(code, CELL)
+    cell_count = np.diff(np.r_[cell, n])
+    group = _cell_clusters(code[cell], GROUP // CELL)  # GROUP == CELL: one cell each
+    del code
+    group_count = np.diff(np.r_[group, cell.size])
+    c_lo = np.minimum.reduceat(lo32, cell, axis=0)
+    c_hi = np.maximum.reduceat(hi32, cell, axis=0)
+    g_lo = np.minimum.reduceat(c_lo, group, axis=0)
+    g_hi = np.maximum.reduceat(c_hi, group, axis=0)
+    g_w = np.add.reduceat(cell_count, group).astype(np.float64)
 
     nodes = _Nodes()
-    root = nodes.add(np.zeros(1, np.int64), np.array([large.size]), np.zeros(1, np.int64))
-    # Stage 1: SAH over large clusters.
-    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, large_w.astype(np.float64), root,
-                                     np.zeros(1, np.int64), np.array([large.size]),
-                                     np.zeros(1, np.int64), bins, trav_cost, 0)
-    n1 = nodes.size
-    # Stage-1 ranges (in large clusters) to ranges of small clusters, in the new order.
-    cum_s = np.r_[0, np.cumsum(large_count[perm_g])]
-    small_perm = np.repeat(large[perm_g], large_count[perm_g]) + \
-        np.arange(small.size) - np.repeat(cum_s[:-1], large_count[perm_g])
-    st = np.concatenate(nodes.start)
-    ct = np.concatenate(nodes.count)
-    s_start, s_count = cum_s[st], cum_s[st + ct] - cum_s[st]
-    # Stage 2: SAH over the small clusters of each large cluster.
+    zero = np.zeros(1, np.int64)
+    root = nodes.add(zero, np.array([group.size]), zero)
+    # Top levels: binned SAH over the groups, down to single groups.
+    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, g_w, root, zero, np.array([group.size]),
+                                     zero, bins, trav_cost, 0)
+    # Node ranges in groups to ranges in cells (groups in their new order).
+    cum_c = np.r_[0, np.cumsum(group_count[perm_g])]
+    cell_perm = np.repeat(group[perm_g] - cum_c[:-1], group_count[perm_g]) + np.arange(cell.size)
+    st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
+    c_start, c_count = cum_c[st], cum_c[st + ct] - cum_c[st]
+    nodes.start, nodes.count = [c_start], [c_count]
     depth = np.concatenate(nodes.depth)
-    perm_s, s_leaves, _ = _sah_stage(
-        nodes, s_lo[small_perm], s_hi[small_perm], small_count[small_perm].astype(np.float64),
-        g_leaves, s_start[g_leaves], s_count[g_leaves], depth[g_leaves], bins, trav_cost, leaf_size)
-    small_final = small_perm[perm_s]
-    cum_t = np.r_[0, np.cumsum(small_count[small_final])]
-    tri_order_sorted = np.repeat(small[small_final], small_count[small_final]) + \
-        np.arange(n) - np.repeat(cum_t[:-1], small_count[small_final])
-    # Node ranges in triangles: stage-1 nodes via small-cluster ranges, stage-2 directly.
-    st = np.concatenate(nodes.start)
-    ct = np.concatenate(nodes.count)
-    st[:n1], ct[:n1] = s_start, s_count
+    # Middle levels: binned SAH over the cells of each group, down to single cells.
+    perm_c, c_leaves, _ = _sah_stage(
+        nodes, c_lo[cell_perm], c_hi[cell_perm], cell_count[cell_perm].astype(np.float64),
+        g_leaves, c_start[g_leaves], c_count[g_leaves], depth[g_leaves], bins, trav_cost, 0)
+    cell_final = cell_perm[perm_c]
+    # Node ranges in cells to ranges in triangles; triangles in Morton order in a cell.
+    cum_t = np.r_[0, np.cumsum(cell_count[cell_final])]
+    tri_order = np.repeat(cell[cell_final] - cum_t[:-1], cell_count[cell_final]) + np.arange(n)
+    st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
     t_start, t_count = cum_t[st], cum_t[st + ct] - cum_t[st]
     nodes.start, nodes.count = [t_start], [t_count]
-    # Stage 3: one leaf or two inside each small cluster (triangles in sorted order).
-    sorted_start = small[small_final][np.searchsorted(cum_t[:-1], t_start[s_leaves])]
-    _split_pairs(nodes, lo32, hi32, s_leaves, sorted_start, t_start[s_leaves], t_count[s_leaves],
-                 leaf_size, trav_cost)
+    g_leaves = c_leaves
+    depth = np.concatenate(nodes.depth)
+    # Bottom levels: inside each cell, the best tree over its Morton order.
+    _cluster_trees(nodes, lo32[tri_order], hi32[tri_order], g_leaves, t_start[g_leaves],
+                   t_count[g_leaves], depth[g_leaves], int(cell_count.max()), leaf_size, trav_cost)
     start = np.concatenate(nodes.start)
     count = np.concatenate(nodes.count)
     left = np.full(nodes.size, -1, np.int64)
     for parent, l_ids in zip(nodes.parent, nodes.left):
         left[parent] = l_ids
     right = np.where(left >= 0, left + 1, -1)
-    return order[tri_order_sorted], dict(start=start, count=count, left=left, right=right,
-                                         depth=np.concatenate(nodes.depth))
+    return order[tri_order], dict(start=start, count=count, left=left, right=right,
+                                  depth=np.concatenate(nodes.depth))
