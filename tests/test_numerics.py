@@ -201,7 +201,7 @@ def test_one_ray_alone_equals_the_same_ray_in_a_batch(fandisk_bvh, fandisk_rays)
     np.testing.assert_array_equal(np.asarray(small_pool.t), np.asarray(batch.t))
 
 
-# --- issue 5: the hard-case suite, property-based where it fits ------------------------
+# --- the hard-case suite, property-based where it fits ---------------------------------
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 

@@ -14,7 +14,7 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_int,
-                   check_refit_vertices, point_triangle_distance2, test_triangles)
+                   check_refit_vertices, point_triangle_distance2, triangle_distance)
 
 __all__ = ["BruteForce"]
 
@@ -66,16 +66,24 @@ class BruteForce(Accelerator):
     def traversal_active(self, st: dict) -> jax.Array:
         return st["row"] < self.triangles.size
 
-    def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
+    def traversal_restart(self, st: dict, mask: jax.Array, lanes: Any) -> dict:
         return dict(row=jnp.where(mask, 0, st["row"]))
 
     def traversal_step(self, st, lanes, acc, acc_state, kernel):
+        def distance(row, valid, limit):
+            return triangle_distance(self.triangles, lanes, row, valid, limit, kernel)
+
+        return self._sweep(st, lanes, acc, acc_state, distance)
+
+    def _sweep(self, st, lanes, acc, acc_state, distance):
+        """The next ``per_step`` rows for every lane; ``distance(row, valid, limit)`` is
+        the ray's ``t`` or the point's squared distance (``inf``: missed)."""
         row = st["row"]
         n = self.triangles.size
         for k in range(self.per_step):
-            r = row + k
-            acc_state = test_triangles(self.triangles, lanes, jnp.minimum(r, n - 1), r < n,
-                                       acc, acc_state, kernel)
+            r = jnp.minimum(row + k, n - 1)
+            d = distance(r, row + k < n, acc.limit(acc_state, lanes))
+            acc_state = acc.update(acc_state, d < jnp.inf, d, r)
         row = jnp.where(acc.done(acc_state), n, row + self.per_step)
         return dict(row=row), acc_state
 
@@ -84,17 +92,13 @@ class BruteForce(Accelerator):
         return dict(row=jnp.zeros(lanes.px.shape, jnp.int32))
 
     def point_traversal_active(self, st: dict) -> jax.Array:
-        return st["row"] < self.triangles.size
+        return self.traversal_active(st)
 
     def point_traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.PointLanes) -> dict:
-        return dict(row=jnp.where(mask, 0, st["row"]))
+        return self.traversal_restart(st, mask, lanes)
 
     def point_traversal_step(self, st, lanes, acc, acc_state):
-        row = st["row"]
-        n = self.triangles.size
-        for k in range(self.per_step):
-            r = row + k
-            d2 = point_triangle_distance2(self.triangles, lanes, jnp.minimum(r, n - 1), r < n,
-                                          acc.limit(acc_state, lanes))
-            acc_state = acc.update(acc_state, d2 < jnp.inf, d2, jnp.minimum(r, n - 1))
-        return dict(row=row + self.per_step), acc_state
+        def distance(row, valid, limit):
+            return point_triangle_distance2(self.triangles, lanes, row, valid, limit)
+
+        return self._sweep(st, lanes, acc, acc_state, distance)

@@ -138,21 +138,14 @@ class KNearestAccumulator:
         return jnp.zeros(state["t"].shape[:-1], bool)
 
 
-class NearestPointAccumulator:
+class NearestPointAccumulator(ClosestAccumulator):
     """Keeps the nearest triangle to a point: ``(d2, row)`` per lane (squared distance,
-    row -1 while nothing within the lane's ``max_d2`` was found). The limit, the best
-    squared distance so far, is what prunes boxes."""
+    row -1 while nothing within the lane's ``max_d2`` was found), updated as
+    :class:`ClosestAccumulator` keeps the nearest hit. The limit, the best squared
+    distance so far, is what prunes boxes."""
 
     def init(self, lanes):
         return jnp.full(lanes.px.shape, jnp.inf, lanes.px.dtype), jnp.full(lanes.px.shape, -1, jnp.int32)
 
     def limit(self, state, lanes):
         return jnp.minimum(state[0], lanes.max_d2)
-
-    def update(self, state, hit, d2, row):
-        best, best_row = state
-        better = hit & (d2 < best)
-        return jnp.where(better, d2, best), jnp.where(better, row, best_row)
-
-    def done(self, state):
-        return jnp.zeros(state[0].shape, bool)
