@@ -14,6 +14,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
+from conftest import N_RAYS
 from jaxcast.testing import brute_force, random_rays
 
 N_SMALL = 64
@@ -207,7 +208,8 @@ def test_rays_in_a_shared_plane():
     d[1::2, 2] = 1.0
     d[::4, :2] = -0.0
     for accel in (jc.Grid.build(mesh, resolution=(4, 4, 2)), jc.Octree.build(mesh, max_depth=1, leaf_size=1)):
-        _check_against_reference(accel, mesh, o, d)
+        # every ray here meets the unit square (from above or below, in the plane or not)
+        _check_against_reference(accel, mesh, o, d, expect_misses=False)
 
 
 # --- API -------------------------------------------------------------------------------
