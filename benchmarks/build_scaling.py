@@ -31,7 +31,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))  # this checkout's jaxcast, not an installed one
-from common import BUNNY, RESULTS, camera_rays, machine, random_rays  # noqa: E402
+from common import BUNNY, RESULTS, camera_rays, machine, pyplot, random_rays  # noqa: E402
 
 
 def _mesh(level: int):
@@ -125,14 +125,9 @@ def _run(level, what, rays_side, timeout=1800):
 
 
 def _plot(rows):
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return
-    os.makedirs(RESULTS, exist_ok=True)
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     for key, label in (("embree", "Embree (Open3D)"), ("host", "jaxcast host"), ("sah", "jaxcast SAH reference"),
                        ("device", "jaxcast device (compiled)")):

@@ -61,3 +61,17 @@ def median_time(fn: Callable[[], object], repeats: int = 5) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend, with the results folder
+    created; None when matplotlib is not installed (the benchmark then prints only)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    os.makedirs(RESULTS, exist_ok=True)
+    return plt

@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import BUNNY, RESULTS, camera_rays, machine, median_time, random_rays  # noqa: E402
+from common import BUNNY, RESULTS, camera_rays, machine, median_time, pyplot, random_rays  # noqa: E402
 
 
 def _mrays(jc, jax, bvh, o, d, repeats):
@@ -51,14 +51,9 @@ def _meshes(tm, quick: bool):
 
 
 def _plot(name, xlabel, series, logx=True):
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return
-    os.makedirs(RESULTS, exist_ok=True)
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     for label, (x, y) in series.items():
         ax.plot(x, y, marker="o", label=label)
