@@ -14,11 +14,18 @@ BUILTIN_VIEW = (-1.0, 0.45, -0.8)  # Spot faces -z: a three-quarter view of her 
 
 
 def _enable_compilation_cache() -> None:
-    """Reuse compiled programs across runs (JAX's persistent cache)."""
+    """Reuse compiled programs across runs (JAX's persistent cache).
+
+    Only the ``jaxcast`` command turns it on: the setting is process-wide, so
+    ``main()`` called from Python leaves the caller's JAX configuration alone.
+    ``JAXCAST_CACHE_DIR`` picks the folder; ``JAXCAST_CACHE_DIR=off`` disables it.
+    """
     import jax
 
     cache = os.environ.get("JAXCAST_CACHE_DIR") or os.path.join(
         os.path.expanduser("~"), ".cache", "jaxcast", "jax")
+    if cache == "off":
+        return
     try:
         os.makedirs(cache, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", cache)
@@ -111,7 +118,6 @@ def render(args: argparse.Namespace) -> int:
     from jaxcast.renderer.effects import EFFECTS, render_rays
     from jaxcast.renderer.shading import depth_colors, normal_colors, to_uint8
 
-    _enable_compilation_cache()
     path = args.mesh or jc.geometry.default_scene_path()
     mesh = jc.load(path)
     view = args.view or ((0.55, 0.35, 1.0) if args.mesh else BUILTIN_VIEW)
@@ -230,5 +236,11 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def console_main() -> int:
+    """The ``jaxcast`` command: :func:`main` with JAX's persistent cache on."""
+    _enable_compilation_cache()
+    return main()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(console_main())
