@@ -266,9 +266,9 @@ class Camera:
     takes the fields as they are.
     """
 
-    eye: jax.Array
-    rotation: jax.Array
-    K: jax.Array
+    eye: jax.Array  # (3,)
+    rotation: jax.Array  # (3, 3)
+    K: jax.Array  # (3, 3)
     width: int = static_field()
     height: int = static_field()
 

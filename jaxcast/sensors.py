@@ -93,11 +93,11 @@ class Lidar:
     Build with :meth:`spinning` or :meth:`from_directions`; move with :meth:`at`.
     """
 
-    position: jax.Array
-    rotation: jax.Array
-    directions: jax.Array
-    min_range: jax.Array
-    max_range: jax.Array
+    position: jax.Array  # (3,)
+    rotation: jax.Array  # (3, 3)
+    directions: jax.Array  # (N, 3)
+    min_range: jax.Array  # ()
+    max_range: jax.Array  # ()
     beams: int = static_field()
     azimuth_count: int = static_field()
 

@@ -8,7 +8,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field

@@ -159,7 +159,7 @@ def _build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     # Per level: node ids, starts, counts, depth; children are filled in as nodes split.
     f_ids, f_start, f_count = np.array([0]), np.array([0]), np.array([n])
     all_start, all_count, all_depth = [f_start], [f_count], [np.zeros(1, np.int64)]
-    all_left, all_right = [], []  # (split node ids, left ids, right ids) per level
+    all_left = []  # (split node ids, left ids, right ids) per level
     n_nodes, depth = 1, 0
     while f_ids.size:
         # Elements of the frontier nodes, node-contiguous.
@@ -325,6 +325,22 @@ def _refit_bounds(coords, children, leaf_rows, levels, xp=jnp):
     return xp.concatenate([lo, hi], axis=-1).reshape(-1, 12)
 
 
+def _refit_arrays(triangles, faces, children, leaf_rows, levels, vertices):
+    """``(F, 9)`` triangle coordinates and ``(I, 12)`` boxes of a tree over moved vertices."""
+    coords = triangles.refit(vertices, faces).coords
+    # Boxes only steer traversal, which carries no gradient.
+    fixed = jax.lax.stop_gradient(coords)
+    if levels:
+        return coords, _refit_bounds(fixed, children, leaf_rows, levels)
+    # A device-built tree: its depth is data, not a static list of levels.
+    from .bvh_device import tree_bounds
+
+    return coords, tree_bounds(fixed, children, leaf_rows)
+
+
+_refit_arrays_jit = jax.jit(_refit_arrays)
+
+
 @pytree_dataclass
 class BVH(Accelerator):
     """A binary SAH bounding volume hierarchy over a triangle mesh.
@@ -448,16 +464,11 @@ class BVH(Accelerator):
         is correct but slower to traverse than a rebuild.
         """
         vertices = check_refit_vertices(vertices, self.num_vertices)
-        triangles = self.triangles.refit(vertices, self.faces)
-        # Boxes only steer traversal, which carries no gradient.
-        coords = jax.lax.stop_gradient(triangles.coords)
-        if self.levels:
-            bounds = _refit_bounds(coords, self.node_children, self.leaf_rows, self.levels)
-        else:  # a device-built tree: its depth is data, not a static list of levels
-            from .bvh_device import tree_bounds
-
-            bounds = tree_bounds(coords, self.node_children, self.leaf_rows)
-        return replace(self, triangles=triangles, node_bounds=bounds)
+        # One compiled program: run op by op, the per-level passes would each compile.
+        # Only the moved arrays pass through it; the topology stays concrete.
+        coords, bounds = _refit_arrays_jit(self.triangles, self.faces, self.node_children,
+                                           self.leaf_rows, self.levels, vertices)
+        return replace(self, triangles=replace(self.triangles, coords=coords), node_bounds=bounds)
 
     def traversal_view(self) -> "BVH":
         """The arrays traversal reads, padded to power-of-two sizes, without refit data.

@@ -13,11 +13,13 @@ from __future__ import annotations
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import TriangleTable
-from .base import Accelerator, BuildInfo, array_bytes, check_choice, check_refit_vertices
+from .base import (Accelerator, BuildInfo, array_bytes, check_choice, check_refit_vertices,
+                   gather_rows, test_triangles)
 
 __all__ = ["OVERLAP_TESTS", "check_overlap", "scene_box", "listing_margin",
            "triangle_box_overlap", "list_cells", "CellListed"]
@@ -163,6 +165,16 @@ class CellListed(Accelerator):
         vertices = _check_within_margin(vertices, self.num_vertices, self.anchor, self.margin,
                                         type(self).__name__)
         return replace(self, triangles=self.triangles.refit(vertices, self.faces))
+
+    def test_listed_triangle(self, listed: jax.Array, row: jax.Array, row_end: jax.Array,
+                             lanes, acc, acc_state, kernel: str):
+        """Test, in every lane whose loaded cell has triangles left (``row < row_end``),
+        the triangle at ``listed[row]``; returns the advanced ``row`` and the updated
+        accumulator state. ``listed`` is the ``(R,)`` cell-list array."""
+        pending = row < row_end
+        tri_row = gather_rows(listed, jnp.minimum(row, listed.shape[0] - 1))
+        acc_state = test_triangles(self.triangles, lanes, tri_row, pending, acc, acc_state, kernel)
+        return row + pending.astype(jnp.int32), acc_state
 
     @property
     def nbytes(self) -> int:

@@ -48,8 +48,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import (BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows, select_lanes,
-                   test_triangles)
+from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows, select_lanes
 from .cells import CellListed, check_overlap, list_cells, listing_margin, scene_box
 
 __all__ = ["Grid", "default_resolution"]
@@ -94,12 +93,12 @@ class Grid(CellListed):
     """
 
     # Besides the fields of CellListed (triangles, margin, faces, anchor):
-    cell_offsets: jax.Array
-    cell_tris: jax.Array
-    lower: jax.Array
-    upper: jax.Array
-    cell_size: jax.Array
-    resolution: tuple = static_field()
+    cell_offsets: jax.Array  # (C+1,) int32
+    cell_tris: jax.Array  # (R,) int32
+    lower: jax.Array  # (3,)
+    upper: jax.Array  # (3,)
+    cell_size: jax.Array  # (3,)
+    resolution: tuple = static_field()  # (nx, ny, nz)
     cells_per_step: int = static_field()
 
     @classmethod
@@ -226,10 +225,8 @@ class Grid(CellListed):
         remaining triangle references.
         """
         row, row_end = st["row"], st["row_end"]
-        pending = row < row_end
-        tri_row = gather_rows(self.cell_tris, jnp.minimum(row, self.cell_tris.shape[0] - 1))
-        acc_state = test_triangles(self.triangles, lanes, tri_row, pending, acc, acc_state, kernel)
-        row = row + pending.astype(jnp.int32)
+        row, acc_state = self.test_listed_triangle(self.cell_tris, row, row_end, lanes, acc,
+                                                   acc_state, kernel)
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
 

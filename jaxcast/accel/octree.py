@@ -34,7 +34,6 @@ rule applied at the visit, never losing a triangle to rounding at a boundary.
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +42,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows, test_triangles
+from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows
 from .stack import NO_NODE, read_slot
 from .cells import CellListed, check_overlap, listing_margin, scene_box, triangle_box_overlap
 
@@ -150,11 +149,11 @@ class Octree(CellListed):
     """
 
     # Besides the fields of CellListed (triangles, margin, faces, anchor):
-    node_cube: jax.Array
-    node_children: jax.Array
-    leaf_offsets: jax.Array
-    leaf_tris: jax.Array
-    root_box: jax.Array
+    node_cube: jax.Array  # (I, 4)
+    node_children: jax.Array  # (I, 8) int32
+    leaf_offsets: jax.Array  # (L+1,) int32
+    leaf_tris: jax.Array  # (R,) int32
+    root_box: jax.Array  # (2, 3): the mesh's box
     root_code: int = static_field()
     stack_size: int = static_field()
 
@@ -288,10 +287,8 @@ class Octree(CellListed):
         ray meets, nearest first; or load a leaf once the previous one is done)."""
         node, stack, stack_t, sp = st["node"], st["stack"], st["stack_t"], st["sp"]
         row, row_end = st["row"], st["row_end"]
-        pending = row < row_end
-        tri_row = gather_rows(self.leaf_tris, jnp.minimum(row, self.leaf_tris.shape[0] - 1))
-        acc_state = test_triangles(self.triangles, lanes, tri_row, pending, acc, acc_state, kernel)
-        row = row + pending.astype(jnp.int32)
+        row, acc_state = self.test_listed_triangle(self.leaf_tris, row, row_end, lanes, acc,
+                                                   acc_state, kernel)
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
 

@@ -17,7 +17,6 @@ vertex. For a closed, consistently oriented mesh this is exactly inside/outside.
 
 from __future__ import annotations
 
-import functools
 from typing import Any, NamedTuple
 
 import jax
