@@ -109,7 +109,6 @@ def build(kind: str, param, mesh):
 def price_list(args, meshes, small, rng):
     """Section 1: one row per configuration."""
     import jax
-    import jax.numpy as jnp
 
     import jaxcast as jc
 
@@ -255,7 +254,6 @@ def closest_bvh_ratio(args, meshes, rng):
 
 def self_hits(args, tm, rng):
     """Section 3: self-hit counts per method and scale."""
-    import jax
     import jax.numpy as jnp
 
     import jaxcast as jc
@@ -351,7 +349,6 @@ def main() -> None:
         args.subset_leak_rays, args.repeats = 20_000, 2
     skip = set(filter(None, args.skip.split(",")))
 
-    import jax
     import trimesh
 
     print(f"machine: {machine()}")

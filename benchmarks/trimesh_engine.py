@@ -86,7 +86,7 @@ def main() -> None:
         print(f"embreex engine unavailable: {e}")
 
     ours_rate = rows[0][1] / rows[0][2] / 1e6
-    print(f"\n| engine | rays | seconds | Mrays/s | jaxcast / engine |")
+    print("\n| engine | rays | seconds | Mrays/s | jaxcast / engine |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for name, count, sec in rows:
         rate = count / sec / 1e6

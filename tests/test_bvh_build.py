@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 import jaxcast as jc
-from conftest import N_RAYS
 from reference import brute_force, random_rays, random_soup
 
 METHODS = ("host", "sah", "device")

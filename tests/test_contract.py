@@ -371,9 +371,10 @@ def test_gradients_through_refit_match_finite_differences(accel_name):
                                else jc.rays.unchecked_rays(o, d))
             return jnp.sum(w[0] * h.t + w[1] * h.u + w[2] * h.v)
 
+        loss = jax.jit(loss)  # one compile for the differences, one for the gradient
         v0 = jnp.asarray(scene.v)
         direction = jnp.asarray(np.random.default_rng(2).normal(size=scene.v.shape))
-        grad = jax.grad(loss)(v0)
+        grad = jax.jit(jax.grad(loss))(v0)
         h = min(1e-6, 0.1 * _refit_step(accel, scene))
         fd = (loss(v0 + h * direction) - loss(v0 - h * direction)) / (2 * h)
         analytic = float(jnp.sum(grad * direction))

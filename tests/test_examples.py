@@ -6,7 +6,6 @@ import importlib.util
 import os
 
 import numpy as np
-import pytest
 import trimesh
 from PIL import Image
 

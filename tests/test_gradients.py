@@ -59,8 +59,9 @@ def test_reverse_mode_matches_finite_differences(scene, wrt):
         args = dict(vertices=scene["vertices"], origins=scene["origins"],
                     directions=scene["directions"])
 
+        @jax.jit
         def f(x):
-            return _loss(scene["bvh"], **{**args, wrt: jnp.asarray(x)}, weights=scene["weights"])
+            return _loss(scene["bvh"], **{**args, wrt: x}, weights=scene["weights"])
 
         hits = jc.closest_hit(scene["bvh"], jc.Rays(scene["origins"], scene["directions"]))
         assert np.all(np.asarray(hits.prim) >= 0)

@@ -248,8 +248,9 @@ def test_gradients_match_finite_differences(wrt):
             return jnp.sum(weights[0] * r.distance + weights[1] * r.point[:, 0]
                            + weights[2] * r.point[:, 2] + weights[3] * sd)
 
+        loss = jax.jit(loss)  # one compile for the differences, one for the gradient
         x = vertices if wrt == "vertices" else points
-        g = np.asarray(jax.grad(loss)(jnp.asarray(x)))
+        g = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(x)))
         for _ in range(3):  # random directions: a full Jacobian would cost 2 calls per entry
             direction = rng.normal(size=x.shape)
             np.testing.assert_allclose(np.sum(g * direction),
