@@ -222,78 +222,85 @@ def _flatten(nodes: dict, leaf_size: int):
     """Depth-first numbering of internal nodes and their child codes.
 
     Returns ``(children (I, 2) int32, leaf_rows (I, 2, L) int32, depth (I,) int64,
-    node (I,) int64)``: ``node`` is each depth-first internal node's id in ``nodes``
-    (``-1`` for the root made up over a single leaf).
+    kid (I, 2) int64)``: ``kid`` holds the ids in ``nodes`` of each depth-first internal
+    node's children (``None`` for the root made up over a single leaf).
     """
-    left, right = nodes["left"], nodes["right"]
+    start, count, left, right = nodes["start"], nodes["count"], nodes["left"], nodes["right"]
     internal = left >= 0
     if not internal[0]:
         # The whole mesh fits in one leaf: give it an internal root whose second child
         # is an empty box that no ray can hit.
-        children = np.array([[_leaf_code(nodes["start"][:1], nodes["count"][:1])[0],
+        children = np.array([[_leaf_code(start[:1], count[:1])[0],
                               _leaf_code(np.zeros(1), np.ones(1))[0]]], dtype=np.int32)
         rows = np.full((1, 2, leaf_size), -1, dtype=np.int32)
-        rows[0, 0, : nodes["count"][0]] = np.arange(nodes["count"][0])
-        return children, rows, np.zeros(1, dtype=np.int64), np.full(1, -1, np.int64)
-    # Internal nodes grouped by depth, once (one sort instead of a pass per depth).
+        rows[0, 0, : count[0]] = np.arange(count[0])
+        return children, rows, np.zeros(1, dtype=np.int64), None
+    # Every node covers a contiguous range of the leaf order, its left child the front
+    # part. So in depth-first order the internal nodes starting at a row come after all
+    # that start before it, and those sharing a start are a chain of left children, one
+    # per depth: the number is a count by start plus the depth below the chain's top.
     ids = np.flatnonzero(internal)
-    by_depth = ids[np.argsort(nodes["depth"][ids], kind="stable")]
-    groups = np.split(by_depth, np.flatnonzero(np.diff(nodes["depth"][by_depth])) + 1)
-    # Internal nodes per subtree, deepest first; then depth-first numbers top-down.
-    size = np.zeros(left.shape, np.int64)
-    for at in groups[::-1]:
-        size[at] = 1 + size[left[at]] + size[right[at]]
-    dfs = np.full(left.shape, -1, dtype=np.int64)
-    dfs[0] = 0
-    for at in groups:
-        lft, rgt = left[at], right[at]
-        dfs[lft] = np.where(internal[lft], dfs[at] + 1, -1)
-        dfs[rgt] = np.where(internal[rgt], dfs[at] + 1 + size[lft], -1)
-    ids = np.flatnonzero(internal)
-    n_int = ids.size
-    children = np.empty((n_int, 2), dtype=np.int32)
-    rows = np.full((n_int, 2, leaf_size), -1, dtype=np.int32)
-    depth = np.empty(n_int, dtype=np.int64)
-    slot = np.arange(leaf_size)
-    for c, kid in enumerate((left[ids], right[ids])):
-        is_int = internal[kid]
-        code = np.where(is_int, dfs[kid], _leaf_code(nodes["start"][kid], np.maximum(nodes["count"][kid], 1)))
-        children[dfs[ids], c] = code
-        leaf_row = nodes["start"][kid][:, None] + slot
-        ok = ~is_int[:, None] & (slot < nodes["count"][kid][:, None])
-        rows[dfs[ids], c] = np.where(ok, leaf_row, -1)
-    depth[dfs[ids]] = nodes["depth"][ids]
-    node = np.empty(n_int, dtype=np.int64)
-    node[dfs[ids]] = ids
-    return children, rows, depth, node
+    st, dp = start[ids], nodes["depth"][ids]
+    per_start = np.bincount(st, minlength=int(count[0]))
+    before = np.cumsum(per_start) - per_start
+    top = np.full(per_start.size, np.iinfo(np.int64).max, np.int64)
+    np.minimum.at(top, st, dp)
+    dfs = before[st] + (dp - top[st])
+    pre = np.empty_like(ids)
+    pre[dfs] = ids  # node ids in depth-first order
+    number = np.full(left.shape, -1, np.int64)
+    number[ids] = dfs
+    kid = np.stack([left[pre], right[pre]], axis=1)  # (I, 2)
+    k_start, k_count = start[kid], count[kid]
+    children = np.where(internal[kid], number[kid],
+                        _leaf_code(k_start, np.maximum(k_count, 1))).astype(np.int32)
+    slot = np.arange(leaf_size, dtype=np.int32)
+    is_leaf = (children < 0)[..., None]
+    rows = np.where(is_leaf & (slot < k_count[..., None]),
+                    k_start.astype(np.int32)[..., None] + slot, np.int32(-1))
+    return children, rows, nodes["depth"][pre], kid
 
 
-def _host_bounds(coords: np.ndarray, nodes: dict, node: np.ndarray) -> np.ndarray:
-    """``(I, 12)`` child boxes of the depth-first internal nodes ``node`` (ids in
-    ``nodes``), from triangle coordinates ``(F, 9)`` in leaf order.
+def _depth_levels(depth: np.ndarray) -> tuple:
+    """Internal nodes per depth, deepest first (node order kept within a depth)."""
+    # A stable sort of 8-bit keys is a radix sort in NumPy.
+    key = (depth.max() - depth).astype(np.uint8 if depth.max() < 256 else np.int64)
+    by_depth = np.argsort(key, kind="stable").astype(np.int32)
+    return tuple(np.split(by_depth, np.flatnonzero(np.diff(key[by_depth])) + 1))
+
+
+def _host_bounds(tri_lo: np.ndarray, tri_hi: np.ndarray, nodes: dict, children: np.ndarray,
+                 kid: np.ndarray, levels: tuple) -> np.ndarray:
+    """``(I, 12)`` child boxes of the depth-first internal nodes, from triangle boxes
+    ``(F, 3)`` in leaf order; ``kid``: the children's ids in ``nodes`` (see
+    :func:`_flatten`).
 
     The same boxes as :func:`_refit_bounds`, computed once per node instead of once per
     level: leaf boxes by one segmented reduction over the leaves' ranges, internal boxes
     bottom-up from their children.
     """
-    tri_lo, tri_hi = _triangle_boxes(coords)
-    left, right = nodes["left"], nodes["right"]
-    n = left.size
-    box_lo = np.empty((n, 3), coords.dtype)
-    box_hi = np.empty((n, 3), coords.dtype)
-    leaves = np.flatnonzero(left < 0)
-    leaves = leaves[np.argsort(nodes["start"][leaves], kind="stable")]
-    box_lo[leaves] = np.minimum.reduceat(tri_lo, nodes["start"][leaves], axis=0)
-    box_hi[leaves] = np.maximum.reduceat(tri_hi, nodes["start"][leaves], axis=0)
-    depth = nodes["depth"]
-    internal = np.flatnonzero(left >= 0)
-    by_depth = internal[np.argsort(-depth[internal], kind="stable")]
-    cuts = np.flatnonzero(np.diff(depth[by_depth])) + 1
-    for ids in np.split(by_depth, cuts):  # deepest first
-        box_lo[ids] = np.minimum(box_lo[left[ids]], box_lo[right[ids]])
-        box_hi[ids] = np.maximum(box_hi[left[ids]], box_hi[right[ids]])
-    kids = np.stack([left[node], right[node]], axis=1)  # (I, 2)
-    lo, hi = kernels.widen_boxes(box_lo[kids], box_hi[kids], np)
+    n_int = children.shape[0]
+    box = np.empty((n_int * 2, 6), tri_lo.dtype)  # per child slot: lo xyz hi xyz
+    leaf = np.flatnonzero(children.ravel() < 0)
+    starts = nodes["start"][kid.ravel()[leaf]]
+    # The leaves partition the rows: their starts in order without a sort.
+    slot_at = np.empty(tri_lo.shape[0], np.int64)
+    slot_at[starts] = leaf
+    first = np.zeros(tri_lo.shape[0], bool)
+    first[starts] = True
+    cuts = np.flatnonzero(first)
+    at = slot_at[cuts]
+    box[at, :3] = np.minimum.reduceat(tri_lo, cuts, axis=0)
+    box[at, 3:] = np.maximum.reduceat(tri_hi, cuts, axis=0)
+    flat = children.ravel()
+    for ids in levels:  # deepest first: children are final before their parents
+        slots = np.stack([2 * ids, 2 * ids + 1], axis=1).ravel()
+        sub = flat[slots]
+        slots = slots[sub >= 0]
+        pair = box.reshape(n_int, 12)[sub[sub >= 0]]  # (n, 12): the child's two boxes
+        box[slots, :3] = np.minimum(pair[:, 0:3], pair[:, 6:9])
+        box[slots, 3:] = np.maximum(pair[:, 3:6], pair[:, 9:12])
+    lo, hi = kernels.widen_boxes(box[:, :3], box[:, 3:], np)
     return np.concatenate([lo, hi], axis=-1).reshape(-1, 12)
 
 
@@ -408,44 +415,46 @@ class BVH(Accelerator):
 
             return build_device(cls, mesh, int(leaf_size))
         t0 = time.perf_counter()
-        verts = np.asarray(mesh.vertices, dtype=np.float64)
-        faces = np.asarray(mesh.faces)
-        tri_lo, tri_hi = _triangle_boxes(np.take(verts, faces.ravel(), axis=0).reshape(-1, 9))
+        dtype = float_dtype(mesh.vertices)
+        faces = np.asarray(mesh.faces).astype(np.int32, copy=False)
+        # Triangle rows and boxes once, in the tree's dtype: the host build ranks splits
+        # in float32, and the node boxes are these boxes' unions.
+        coords = np.take(np.asarray(mesh.vertices, dtype), faces.ravel(), axis=0).reshape(-1, 9)
+        tri_lo, tri_hi = _triangle_boxes(coords)
         if method == "sah":
-            order, nodes = _build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
+            lo64, hi64 = _triangle_boxes(np.take(np.asarray(mesh.vertices, np.float64),
+                                                 faces.ravel(), axis=0).reshape(-1, 9))
+            order, nodes = _build_topology(lo64, hi64, int(leaf_size), int(bins))
+            del lo64, hi64
         else:
             order, nodes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
+        children, leaf_rows, depth, kid = _flatten(nodes, int(leaf_size))
+        levels = _depth_levels(depth)
+        coords = np.take(coords, order, axis=0)
+        if kid is None:
+            bounds = _refit_bounds(coords, children, leaf_rows, levels, xp=np)
+        else:
+            bounds = _host_bounds(np.take(tri_lo, order, axis=0), np.take(tri_hi, order, axis=0),
+                                  nodes, children, kid, levels)
         del tri_lo, tri_hi
-        children, leaf_rows, depth, node = _flatten(nodes, int(leaf_size))
-        by_depth = np.argsort(-depth, kind="stable").astype(np.int32)  # deepest first
-        levels = tuple(np.split(by_depth, np.flatnonzero(np.diff(depth[by_depth])) + 1))
-        faces_sorted = np.take(faces, order, axis=0).astype(np.int32)
-        bvh = cls._assemble(
-            np.asarray(mesh.vertices), faces_sorted, order.astype(np.int32), children, leaf_rows,
-            levels, mesh.num_vertices, int(depth.max()) + 1, int(leaf_size), None,
-            nodes=nodes if node[0] >= 0 else None, node=node,
-        )
+        bvh = cls._assemble(coords, bounds, np.take(faces, order, axis=0), order.astype(np.int32),
+                            children, leaf_rows, levels, mesh.num_vertices, int(depth.max()) + 1,
+                            int(leaf_size), None)
         jax.block_until_ready(bvh.node_bounds)
         seconds = time.perf_counter() - t0
-        leaf_counts = (np.asarray(leaf_rows) >= 0).sum(axis=2)[np.asarray(children) < 0]
+        n_leaves = int(np.count_nonzero(children < 0))  # the leaves hold every triangle once
         info = BuildInfo(seconds, (
             ("triangles", mesh.num_faces),
             ("internal_nodes", int(children.shape[0])),
-            ("leaves", int(leaf_counts.size)),
-            ("mean_leaf_size", float(leaf_counts.mean()) if leaf_counts.size else 0.0),
+            ("leaves", n_leaves),
+            ("mean_leaf_size", mesh.num_faces / n_leaves if n_leaves else 0.0),
             ("depth", int(depth.max()) + 1),
         ))
         return replace(bvh, info=info)
 
     @classmethod
-    def _assemble(cls, vertices, faces_sorted, prim, children, leaf_rows, levels, num_vertices,
-                  stack_size, leaf_size, info, nodes=None, node=None):
-        dtype = float_dtype(vertices)
-        coords = np.take(np.asarray(vertices, dtype), faces_sorted.ravel(), axis=0).reshape(-1, 9)
-        if nodes is not None:
-            bounds = _host_bounds(coords, nodes, node)
-        else:
-            bounds = _refit_bounds(coords, children, leaf_rows, levels, xp=np)
+    def _assemble(cls, coords, bounds, faces_sorted, prim, children, leaf_rows, levels,
+                  num_vertices, stack_size, leaf_size, info):
         # device_put, not jnp.asarray: the latter compiles a copy per array shape.
         coords, bounds, children, leaf_rows, prim, faces_sorted, levels = jax.device_put(
             (coords, bounds, children, leaf_rows, prim, faces_sorted, tuple(levels)))
