@@ -426,17 +426,20 @@ class BVH(Accelerator):
                                                  faces.ravel(), axis=0).reshape(-1, 9))
             order, nodes = _build_topology(lo64, hi64, int(leaf_size), int(bins))
             del lo64, hi64
+            sorted_boxes = None
         else:
-            order, nodes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size), int(bins))
+            order, nodes, sorted_boxes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size),
+                                                                 int(bins))
         children, leaf_rows, depth, kid = _flatten(nodes, int(leaf_size))
         levels = _depth_levels(depth)
         coords = np.take(coords, order, axis=0)
         if kid is None:
             bounds = _refit_bounds(coords, children, leaf_rows, levels, xp=np)
         else:
-            bounds = _host_bounds(np.take(tri_lo, order, axis=0), np.take(tri_hi, order, axis=0),
-                                  nodes, children, kid, levels)
-        del tri_lo, tri_hi
+            if sorted_boxes is None:
+                sorted_boxes = np.take(tri_lo, order, axis=0), np.take(tri_hi, order, axis=0)
+            bounds = _host_bounds(*sorted_boxes, nodes, children, kid, levels)
+        del tri_lo, tri_hi, sorted_boxes
         bvh = cls._assemble(coords, bounds, np.take(faces, order, axis=0), order.astype(np.int32),
                             children, leaf_rows, levels, mesh.num_vertices, int(depth.max()) + 1,
                             int(leaf_size), None)

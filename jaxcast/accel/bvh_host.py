@@ -30,22 +30,51 @@ CELL = 8  # most triangles in a cell
 _BITS = 21  # per axis: 63-bit codes
 
 
+def _spread_table(bits: int) -> np.ndarray:
+    """``(2**bits,)`` uint64: each index with two zero bits inserted between its bits."""
+    x = np.arange(2**bits, dtype=np.uint64)
+    out = np.zeros_like(x)
+    for i in range(bits):
+        out |= ((x >> np.uint64(i)) & np.uint64(1)) << np.uint64(3 * i)
+    return out
+
+
+_SPREAD = _spread_table(11)  # 21-bit coordinates in two lookups
+
+
 def _spread_bits(x: np.ndarray) -> np.ndarray:
-    """Insert two zero bits between the low 21 bits of ``x`` (uint64)."""
-    x = x & np.uint64(0x1FFFFF)
-    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
-                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
-        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-    return x
+    """Insert two zero bits between the low 21 bits of ``x`` (uint32 or uint64)."""
+    x = x.astype(np.uint32) & np.uint32(0x1FFFFF)
+    return _SPREAD[x & np.uint32(0x7FF)] | (_SPREAD[x >> np.uint32(11)] << np.uint64(33))
 
 
 def morton_codes(cent: np.ndarray) -> np.ndarray:
     """``(F,)`` uint64 Morton codes of points ``(F, 3)`` quantized to their bounding box."""
     lo, hi = cent.min(axis=0), cent.max(axis=0)
     extent = np.where(hi > lo, hi - lo, 1.0)
-    q = ((cent - lo) * ((2**_BITS - 1) / extent)).astype(np.uint64)
-    return (_spread_bits(q[:, 0]) << np.uint64(2)) | (_spread_bits(q[:, 1]) << np.uint64(1)) \
-        | _spread_bits(q[:, 2])
+    q = ((cent - lo) * ((2**_BITS - 1) / extent)).astype(np.uint32)
+    code = _spread_bits(q[:, 0]) << np.uint64(2)
+    code |= _spread_bits(q[:, 1]) << np.uint64(1)
+    code |= _spread_bits(q[:, 2])
+    return code
+
+
+def _morton_order(code: np.ndarray) -> np.ndarray:
+    """``argsort(code)``, ties by index: a sort of values (several times faster in NumPy
+    than an argsort) over the codes' top bits with the index in the low bits, then a
+    stable argsort of the nearly sorted codes where dropped bits left them out of order."""
+    n = code.size
+    idx_bits = max(1, (n - 1).bit_length())
+    keep = min(63, 64 - idx_bits)  # top code bits that fit beside the index
+    packed = (code >> np.uint64(63 - keep)) << np.uint64(idx_bits)
+    packed |= np.arange(n, dtype=np.uint64)
+    packed.sort()
+    order = (packed & np.uint64(2**idx_bits - 1)).astype(np.int64)
+    del packed
+    sorted_code = code[order]
+    if (sorted_code[1:] < sorted_code[:-1]).any():
+        order = order[np.argsort(sorted_code, kind="stable")]
+    return order
 
 
 def _cell_clusters(code: np.ndarray, max_size: int) -> np.ndarray:
@@ -56,11 +85,17 @@ def _cell_clusters(code: np.ndarray, max_size: int) -> np.ndarray:
     if max_size <= 1:
         return np.arange(n)
     diff = code[1:] ^ code[:-1]
-    shift = 0
-    for shift in range(0, 3 * _BITS + 3, 3):
-        cells = 1 + np.count_nonzero(diff >> np.uint64(shift))
-        if n / cells >= max_size / 2:
-            break
+    # Occupied cells shrink with the level: bisect for the finest level with enough
+    # codes per cell (the coarsest level if none has).
+    levels = list(range(0, 3 * _BITS + 3, 3))
+    lo_i, hi_i = 0, len(levels) - 1
+    while lo_i < hi_i:
+        mid = (lo_i + hi_i) // 2
+        if n / (1 + np.count_nonzero(diff >> np.uint64(levels[mid]))) >= max_size / 2:
+            hi_i = mid
+        else:
+            lo_i = mid + 1
+    shift = levels[lo_i]
     new = np.empty(n, bool)
     new[0] = True
     new[1:] = (diff >> np.uint64(shift)) != 0
@@ -74,11 +109,17 @@ def _area(lo, hi):
     return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
 
 
-def _best_splits(lo, hi, cent, weight, counts, bins, trav_cost, leaf_size):
+def _area_t(lo, hi):  # boxes along the first axis
+    d = np.maximum(hi - lo, 0.0)
+    return d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
+
+
+def _best_splits(lo, hi, cent, weight, counts, offs, seg, bins, trav_cost, leaf_size):
     """Best binned-SAH split of k nodes whose E elements are node-contiguous.
 
-    Args: element boxes ``lo, hi`` and centroids ``cent`` ``(E, 3)`` float32, weights
-    ``(E,)`` (triangles per element), node element counts ``(k,)`` (all >= 2).
+    Args: element boxes ``lo, hi`` and doubled centroids ``cent`` ``(3, E)`` float32,
+    weights ``(E,)`` (triangles per element), node element counts ``(k,)`` (all >= 2),
+    their offsets ``(k,)`` and each element's node ``seg (E,)``.
 
     Returns ``(go_left (E,) bool, leaf (k,) bool)``: per element whether it goes left
     (every node gets two non-empty sides; nodes whose centroids coincide are halved by
@@ -87,37 +128,33 @@ def _best_splits(lo, hi, cent, weight, counts, bins, trav_cost, leaf_size):
     """
     k = counts.size
     if (counts == 2).all():  # one way to split a pair
-        a_lo, a_hi, b_lo, b_hi = lo[0::2], hi[0::2], lo[1::2], hi[1::2]
-        node_area = _area(np.minimum(a_lo, b_lo), np.maximum(a_hi, b_hi))
-        w = weight.reshape(-1, 2)
+        a_lo, a_hi, b_lo, b_hi = lo[:, 0::2], hi[:, 0::2], lo[:, 1::2], hi[:, 1::2]
+        node_area = _area_t(np.minimum(a_lo, b_lo), np.maximum(a_hi, b_hi))
+        w0, w1 = weight[0::2].astype(np.float64), weight[1::2].astype(np.float64)
+        tris = w0 + w1
         with np.errstate(invalid="ignore", divide="ignore"):
             split_cost = trav_cost + np.where(
-                node_area > 0, (w[:, 0] * _area(a_lo, a_hi) + w[:, 1] * _area(b_lo, b_hi)) / node_area,
-                w.sum(axis=1))
-        tris = w.sum(axis=1)
+                node_area > 0, (w0 * _area_t(a_lo, a_hi) + w1 * _area_t(b_lo, b_hi)) / node_area, tris)
         go_left = np.zeros(2 * k, bool)
         go_left[0::2] = True
         return go_left, (tris <= leaf_size) & (tris <= split_cost)
-    offs = np.zeros(k, np.int64)
-    np.cumsum(counts[:-1], out=offs[1:])
-    seg = np.repeat(np.arange(k), counts)
-    cmin = np.minimum.reduceat(cent, offs, axis=0)
-    cmax = np.maximum.reduceat(cent, offs, axis=0)
+    cmin = np.minimum.reduceat(cent, offs, axis=1)
+    cmax = np.maximum.reduceat(cent, offs, axis=1)
     extent = cmax - cmin
     scale = np.where(extent > 0, bins / np.where(extent > 0, extent, 1), 0).astype(np.float32)
-    ebin = ((cent - np.repeat(cmin, counts, axis=0)) * np.repeat(scale, counts, axis=0)).astype(np.int32)
+    ebin = ((cent - np.repeat(cmin, counts, axis=1)) * np.repeat(scale, counts, axis=1)).astype(np.int32)
     np.clip(ebin, 0, bins - 1, out=ebin)
     nkeys = k * bins
     cnt = np.empty((3, nkeys), np.float32)
     blo = np.full((3, 3, nkeys), np.inf, np.float32)  # (axis, dim, key)
     bhi = np.full((3, 3, nkeys), -np.inf, np.float32)
-    lo_t, hi_t = np.ascontiguousarray(lo.T), np.ascontiguousarray(hi.T)
+    key = ebin * np.int32(k)
+    key += seg
     for a in range(3):
-        key = ebin[:, a] * k + seg
-        cnt[a] = np.bincount(key, weights=weight, minlength=nkeys)
+        cnt[a] = np.bincount(key[a], weights=weight, minlength=nkeys)
         for d in range(3):
-            np.minimum.at(blo[a, d], key, lo_t[d])
-            np.maximum.at(bhi[a, d], key, hi_t[d])
+            np.minimum.at(blo[a, d], key[a], lo[d])
+            np.maximum.at(bhi[a, d], key[a], hi[d])
     # (axis, dim, bin, node): prefix and suffix boxes along the bins run vectorized over
     # the nodes (a short last axis would make every accumulate a slow row loop).
     blo, bhi, cnt = blo.reshape(3, 3, bins, k), bhi.reshape(3, 3, bins, k), cnt.reshape(3, bins, k)
@@ -141,15 +178,19 @@ def _best_splits(lo, hi, cent, weight, counts, bins, trav_cost, leaf_size):
     cost = left_n * left_a + right_n * right_a  # (3, bins - 1, k)
     cost = np.where((left_n > 0) & (right_n > 0), cost, np.inf).transpose(2, 0, 1).reshape(k, -1)
     best = cost.argmin(axis=1)
-    ok = np.isfinite(cost[np.arange(k), best])
+    best_cost = cost[np.arange(k), best]
+    ok = np.isfinite(best_cost)
     axis, edge = best // (bins - 1), best % (bins - 1)
-    rank = np.arange(seg.size) - offs[seg]
-    go_left = np.where(ok[seg], ebin[np.arange(seg.size), axis[seg]] <= edge[seg],
-                       rank < (counts // 2)[seg])
-    tris = np.add.reduceat(weight, offs)
-    node_area = _area(np.minimum.reduceat(lo, offs, axis=0), np.maximum.reduceat(hi, offs, axis=0))
+    go_left = np.take_along_axis(ebin, np.repeat(axis, counts)[None], axis=0)[0] <= np.repeat(edge, counts)
+    if not ok.all():
+        rank = np.arange(seg.size) - np.repeat(offs, counts)
+        halve = np.repeat(~ok, counts)
+        go_left[halve] = (rank < np.repeat(counts // 2, counts))[halve]
+    # The node's box is every bin's box along any axis.
+    tris = (left_n[0, -1] + cnt[0, -1]).astype(np.float64)
+    node_area = _area_t(llo[0, :, -1], lhi[0, :, -1])
     with np.errstate(invalid="ignore", divide="ignore"):
-        split_cost = trav_cost + np.where(node_area > 0, cost[np.arange(k), best] / node_area, tris)
+        split_cost = trav_cost + np.where(node_area > 0, best_cost / node_area, tris)
     leaf = (tris <= leaf_size) & ((tris <= split_cost) | ~ok)
     return go_left, leaf
 
@@ -175,6 +216,13 @@ class _Nodes:
         self.left.append(left_ids)
 
 
+_SIZE_CLASSES = ((2, 2), (4, 4), (8, 8))  # (most elements, bins) below the full bin count
+
+
+def _size_class(count):
+    return np.searchsorted(np.array([c for c, _ in _SIZE_CLASSES]), count).astype(np.int8)
+
+
 def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, trav_cost,
                leaf_size):
     """Split nodes ``ids`` (element ranges ``start, count``) top-down by binned SAH
@@ -183,94 +231,131 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
     Returns the element permutation, the ids of the one-element nodes and of the leaves
     the SAH chose.
     """
-    cent = 0.5 * (lo + hi)
     perm = np.arange(lo.shape[0])
     leaves, sah_leaves = [], []
+    one = count <= 1
+    leaves.append(ids[one])
+    # The live nodes' elements are kept node-contiguous and in place in ``x``: boxes
+    # (rows 0 to 5) and weights (row 6), component-major, nodes grouped by size class
+    # (fewer bins for small nodes).
+    keep = ~one
+    order = np.argsort(_size_class(count[keep]), kind="stable")
+    ids, start, count, depth = (v[keep][order] for v in (ids, start, count, depth))
+    offs = np.cumsum(count) - count
+    src = np.arange(count.sum()) + np.repeat(start - offs, count)
+    x = np.take(np.concatenate([lo.T, hi.T, weight.astype(np.float32)[None]]), src, axis=1)
+    el = src
     while ids.size:
-        done = count <= 1
-        leaves.append(ids[done])
-        ids, start, count, depth = ids[~done], start[~done], count[~done], depth[~done]
-        if not ids.size:
-            break
-        size_class = np.select([count == 2, count <= 4, count <= 8], [0, 1, 2], 3)
-        go_left = None
-        order = np.argsort(size_class, kind="stable")  # group nodes by their bin count
-        ids, start, count, depth, size_class = (x[order] for x in (ids, start, count, depth, size_class))
-        offs = np.zeros(ids.size, np.int64)
+        k = ids.size
+        offs = np.zeros(k, np.int64)
         np.cumsum(count[:-1], out=offs[1:])
-        pos = np.arange(count.sum()) - np.repeat(offs - start, count)
-        el = perm[pos]
-        e_lo, e_hi = np.take(lo, el, axis=0), np.take(hi, el, axis=0)
-        e_c, e_w = np.take(cent, el, axis=0), weight[el]
+        seg = np.repeat(np.arange(k, dtype=np.int32), count)
+        cent = x[0:3] + x[3:6]
         go_left = np.empty(el.size, bool)
-        leaf = np.zeros(ids.size, bool)
-        for cls, nb in ((0, 2), (1, 4), (2, 8), (3, bins)):
-            sel = np.flatnonzero(size_class == cls)
-            if not sel.size:
+        leaf = np.zeros(k, bool)
+        cls = _size_class(count)
+        bounds = np.searchsorted(cls, np.arange(len(_SIZE_CLASSES) + 2))
+        for c in range(len(_SIZE_CLASSES) + 1):
+            n0, n1 = bounds[c], bounds[c + 1]
+            if n0 == n1:
                 continue
-            a, b = offs[sel[0]], offs[sel[-1]] + count[sel[-1]]
-            go_left[a:b], leaf[sel] = _best_splits(e_lo[a:b], e_hi[a:b], e_c[a:b], e_w[a:b], count[sel],
-                                                   min(nb, bins), trav_cost, leaf_size)
+            nb = min(_SIZE_CLASSES[c][1] if c < len(_SIZE_CLASSES) else bins, bins)
+            e0, e1 = offs[n0], offs[n1 - 1] + count[n1 - 1]
+            go_left[e0:e1], leaf[n0:n1] = _best_splits(
+                x[0:3, e0:e1], x[3:6, e0:e1], cent[:, e0:e1], x[6, e0:e1], count[n0:n1],
+                offs[n0:n1] - e0, seg[e0:e1] - np.int32(n0), nb, trav_cost, leaf_size)
+        del cent
         if leaf.any():
             sah_leaves.append(ids[leaf])
-            keep = ~leaf
-            el_keep = np.repeat(keep, count)
-            ids, start, count, depth = ids[keep], start[keep], count[keep], depth[keep]
-            el, go_left = el[el_keep], go_left[el_keep]
-            offs = np.zeros(ids.size, np.int64)
-            np.cumsum(count[:-1], out=offs[1:])
-            if not ids.size:
-                break
-        seg = np.repeat(np.arange(ids.size), count)
+            go_left[np.repeat(leaf, count)] = True  # stays whole; dropped below
         # Stable partition of every node's range: left part, then right part.
-        n_left = np.bincount(seg, weights=go_left, minlength=ids.size).astype(np.int64)
-        left_rank = np.cumsum(go_left) - go_left
-        left_before = np.repeat(np.r_[0, np.cumsum(n_left)[:-1]], count)
-        rank = np.arange(el.size) - np.repeat(offs, count)
-        dest = np.where(go_left, left_rank - left_before,
-                        np.repeat(n_left, count) + rank - (left_rank - left_before))
-        perm[np.repeat(start, count) + dest] = el
+        before = np.zeros(el.size + 1, np.int64)
+        np.cumsum(go_left, out=before[1:])
+        n_left = before[offs + count] - before[offs]
+        n_left[leaf] = count[leaf]
         child_start = np.stack([start, start + n_left], axis=1).ravel()
         child_count = np.stack([n_left, count - n_left], axis=1).ravel()
-        child_depth = np.repeat(depth + 1, 2)
+        split = np.repeat(~leaf, 2)
+        child_start, child_count = child_start[split], child_count[split]
+        child_depth = np.repeat(depth[~leaf] + 1, 2)
         child_ids = nodes.add(child_start, child_count, child_depth)
-        nodes.link(ids, child_ids[::2])
-        ids, start, count, depth = child_ids, child_start, child_count, child_depth
+        nodes.link(ids[~leaf], child_ids[::2])
+        # Each element's child (2 per node; -1: the node became a leaf) and rank in it.
+        rank = before[:-1] - np.repeat(before[offs], count)  # left rank
+        pos = np.arange(el.size) - np.repeat(offs, count)
+        rank = np.where(go_left, rank, pos - rank)
+        slot = np.full(2 * k, -1, np.int64)
+        slot[split] = np.arange(child_ids.size)
+        child = slot[2 * seg + ~go_left]
+        # Leaves and one-element children are final; the rest go on, grouped by class.
+        done = child_count <= 1
+        leaves.append(child_ids[done])
+        live = ~done
+        live_ids = np.flatnonzero(live)
+        order = live_ids[np.argsort(_size_class(child_count[live]), kind="stable")]
+        new_off = np.full(child_ids.size, -1, np.int64)
+        new_off[order] = np.cumsum(child_count[order]) - child_count[order]
+        tgt = np.where(child >= 0, new_off[np.maximum(child, 0)], -1)
+        final = (tgt < 0) & (child >= 0)  # one-element children
+        perm[child_start[child[final]]] = el[final]
+        if leaf.any():
+            in_leaf = child < 0
+            perm[np.repeat(start[leaf], count[leaf]) + rank[in_leaf]] = el[in_leaf]
+        move = tgt >= 0
+        dest = tgt[move] + rank[move]
+        src = np.empty(dest.size, np.int64)
+        src[dest] = np.flatnonzero(move)
+        x = np.take(x, src, axis=1)
+        el = el[src]
+        ids, start, count, depth = (child_ids[order], child_start[order], child_count[order],
+                                    child_depth[order])
     return perm, np.concatenate(leaves), np.concatenate(sah_leaves or [np.zeros(0, np.int64)])
 
 
-def _cluster_trees(nodes: _Nodes, lo, hi, ids, start, count, depth, size, leaf_size, trav_cost):
+def _cluster_trees(nodes: _Nodes, lo, hi, rows_of, ids, start, count, depth, size, leaf_size,
+                   trav_cost):
     """Below nodes ``ids``, each over a cluster of at most ``size`` triangles (range
-    ``start, count`` of ``lo, hi`` in their final order): the tree of least SAH cost
-    among all trees whose nodes are contiguous ranges of the cluster's order.
+    ``start, count`` of the final order; triangle boxes ``lo[rows_of], hi[rows_of]``
+    ``(F, 3)`` in that order): the tree of least
+    SAH cost among all trees whose nodes are contiguous ranges of the cluster's order.
 
     Interval dynamic programming, vectorized over the clusters: ``cost[i, m]`` is the
     least cost of a subtree over the ``m`` triangles from position ``i``:
     ``A * m`` as one leaf (``m <= leaf_size``), or ``trav_cost * A`` plus the best
-    ``cost[i, l] + cost[i + l, m - l]``. About ``size**2 / 2`` elementwise steps over all
-    clusters; the triangles never move.
+    ``cost[i, l] + cost[i + l, m - l]``. About ``size**2 / 2`` elementwise steps over the
+    clusters of at least ``m`` triangles for each ``m``; the triangles never move.
     """
+    big = count > 1  # a one-triangle cluster is a leaf already
+    ids, start, count, depth = ids[big], start[big], count[big], depth[big]
+    # Largest clusters first: those holding ranges of m triangles are a prefix.
+    order = np.argsort(-count.astype(np.int8), kind="stable")
+    ids, start, count, depth = ids[order], start[order], count[order], depth[order]
     c = ids.size
     if not c:
         return
+    n_at_least = np.searchsorted(-count, -np.arange(size + 2), side="right")  # clusters with >= m
     pos = np.arange(size)[:, None]
     rows = start + np.minimum(pos, count - 1)  # (size, C); past the end: repeat the last
-    t_lo, t_hi = lo[rows], hi[rows]  # (size, C, 3)
+    rows = np.take(rows_of, rows)
+    # (3, size, C): each coordinate's rows contiguous for the elementwise steps.
+    t_lo = np.ascontiguousarray(np.take(lo, rows, axis=0).transpose(2, 0, 1))
+    t_hi = np.ascontiguousarray(np.take(hi, rows, axis=0).transpose(2, 0, 1))
     # Ranges of m triangles from position i, for every i at once: row off[m] + i.
     off = np.r_[0, 0, np.cumsum(np.arange(size, 0, -1))]
-    area = np.empty((off[-1], c), np.float32)
     cost = np.empty((off[-1], c), np.float32)
     choice = np.zeros((off[-1], c), np.int8)  # left child's size; 0: one leaf
-    b_lo, b_hi = t_lo.copy(), t_hi.copy()
-    area[off[1]:off[2]] = cost[off[1]:off[2]] = _area(b_lo, b_hi)
+    b_lo, b_hi = t_lo, t_hi
+    cost[off[1]:off[2]] = _area_t(b_lo, b_hi)
     for m in range(2, size + 1):
         k = size - m + 1  # ranges of m triangles start at 0 .. k - 1
-        b_lo, b_hi = np.minimum(b_lo[:k], t_lo[m - 1:]), np.maximum(b_hi[:k], t_hi[m - 1:])
-        a_m = area[off[m]:off[m + 1]] = _area(b_lo, b_hi)
-        best = np.full((k, c), np.inf, np.float32)
-        pick = np.zeros((k, c), np.int8)
+        w = n_at_least[m]
+        b_lo = np.minimum(b_lo[:, :k, :w], t_lo[:, m - 1:, :w])
+        b_hi = np.maximum(b_hi[:, :k, :w], t_hi[:, m - 1:, :w])
+        a_m = _area_t(b_lo, b_hi)
+        best = np.full((k, w), np.inf, np.float32)
+        pick = np.zeros((k, w), np.int8)
         for left in range(1, m):
-            split = cost[off[left]:off[left] + k] + cost[off[m - left] + left:off[m - left] + left + k]
+            split = cost[off[left]:off[left] + k, :w] + cost[off[m - left] + left:off[m - left] + left + k, :w]
             np.copyto(pick, np.int8(left), where=split < best)
             np.minimum(best, split, out=best)
         best += trav_cost * a_m
@@ -279,8 +364,8 @@ def _cluster_trees(nodes: _Nodes, lo, hi, ids, start, count, depth, size, leaf_s
             leaf = leaf_cost <= best
             np.copyto(pick, np.int8(0), where=leaf)
             np.minimum(best, leaf_cost, out=best)
-        cost[off[m]:off[m + 1]], choice[off[m]:off[m + 1]] = best, pick
-    del cost, area, t_lo, t_hi, b_lo, b_hi
+        cost[off[m]:off[m + 1], :w], choice[off[m]:off[m + 1], :w] = best, pick
+    del cost, t_lo, t_hi, b_lo, b_hi
     # Emit the chosen trees top-down, all clusters at once.
     clus, first, m = np.arange(c), np.zeros(c, np.int64), count.astype(np.int64)
     while ids.size:
@@ -309,16 +394,18 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
       bins: SAH bins per axis (top levels).
       trav_cost: a traversal step's cost relative to a triangle test.
 
-    Returns ``(order, nodes)`` as ``bvh._build_topology``: the triangle order (leaves
-    contiguous) and per node ``start, count, left, right, depth`` (``left = -1`` for
-    leaves; node 0 is the root).
+    Returns ``(order, nodes, (lo, hi))``: ``order, nodes`` as ``bvh._build_topology``
+    (the triangle order, leaves contiguous, and per node ``start, count, left, right,
+    depth``; ``left = -1`` for leaves; node 0 is the root), and the boxes in that order
+    (the input's dtype).
     """
     n = lo.shape[0]
-    lo32, hi32 = lo.astype(np.float32), hi.astype(np.float32)
-    code = morton_codes(0.5 * (lo32 + hi32))
-    order = np.argsort(code)
+    lo32, hi32 = lo.astype(np.float32, copy=False), hi.astype(np.float32, copy=False)
+    code = morton_codes(lo32 + hi32)  # doubled centroids: the same quantized codes
+    order = _morton_order(code)
     code = code[order]
-    lo32, hi32 = lo32[order], hi32[order]
+    lo_m, hi_m = np.take(lo, order, axis=0), np.take(hi, order, axis=0)  # Morton order
+    lo32, hi32 = lo_m.astype(np.float32, copy=False), hi_m.astype(np.float32, copy=False)
     # Cells: Morton cells of at most CELL triangles; groups: cells of at most
     # GROUP // CELL cells (by the code of their first triangle). Both in Morton order.
     cell = _cell_clusters(code, CELL)
@@ -328,44 +415,49 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     group_count = np.diff(np.r_[group, cell.size])
     c_lo = np.minimum.reduceat(lo32, cell, axis=0)
     c_hi = np.maximum.reduceat(hi32, cell, axis=0)
-    g_lo = np.minimum.reduceat(c_lo, group, axis=0)
-    g_hi = np.maximum.reduceat(c_hi, group, axis=0)
-    g_w = np.add.reduceat(cell_count, group).astype(np.float64)
 
     nodes = _Nodes()
     zero = np.zeros(1, np.int64)
-    root = nodes.add(zero, np.array([group.size]), zero)
-    # Top levels: binned SAH over the groups, down to single groups.
-    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, g_w, root, zero, np.array([group.size]),
-                                     zero, bins, trav_cost, 0)
-    # Node ranges in groups to ranges in cells (groups in their new order).
-    cum_c = np.r_[0, np.cumsum(group_count[perm_g])]
-    cell_perm = np.repeat(group[perm_g] - cum_c[:-1], group_count[perm_g]) + np.arange(cell.size)
-    st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
-    c_start, c_count = cum_c[st], cum_c[st + ct] - cum_c[st]
-    nodes.start, nodes.count = [c_start], [c_count]
-    depth = np.concatenate(nodes.depth)
-    # Middle levels: binned SAH over the cells of each group, down to single cells.
-    perm_c, c_leaves, _ = _sah_stage(
-        nodes, c_lo[cell_perm], c_hi[cell_perm], cell_count[cell_perm].astype(np.float64),
-        g_leaves, c_start[g_leaves], c_count[g_leaves], depth[g_leaves], bins, trav_cost, 0)
-    cell_final = cell_perm[perm_c]
+    if group.size == cell.size:  # groups are the cells
+        root = nodes.add(zero, np.array([cell.size]), zero)
+        cell_final, c_leaves, _ = _sah_stage(nodes, c_lo, c_hi, cell_count.astype(np.float64), root,
+                                             zero, np.array([cell.size]), zero, bins, trav_cost, 0)
+    else:
+        g_lo = np.minimum.reduceat(c_lo, group, axis=0)
+        g_hi = np.maximum.reduceat(c_hi, group, axis=0)
+        g_w = np.add.reduceat(cell_count, group).astype(np.float64)
+        root = nodes.add(zero, np.array([group.size]), zero)
+        # Top levels: binned SAH over the groups, down to single groups.
+        perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, g_w, root, zero, np.array([group.size]),
+                                         zero, bins, trav_cost, 0)
+        # Node ranges in groups to ranges in cells (groups in their new order).
+        cum_c = np.r_[0, np.cumsum(group_count[perm_g])]
+        cell_perm = np.repeat(group[perm_g] - cum_c[:-1], group_count[perm_g]) + np.arange(cell.size)
+        st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
+        c_start, c_count = cum_c[st], cum_c[st + ct] - cum_c[st]
+        nodes.start, nodes.count = [c_start], [c_count]
+        depth = np.concatenate(nodes.depth)
+        # Middle levels: binned SAH over the cells of each group, down to single cells.
+        perm_c, c_leaves, _ = _sah_stage(
+            nodes, c_lo[cell_perm], c_hi[cell_perm], cell_count[cell_perm].astype(np.float64),
+            g_leaves, c_start[g_leaves], c_count[g_leaves], depth[g_leaves], bins, trav_cost, 0)
+        cell_final = cell_perm[perm_c]
     # Node ranges in cells to ranges in triangles; triangles in Morton order in a cell.
     cum_t = np.r_[0, np.cumsum(cell_count[cell_final])]
     tri_order = np.repeat(cell[cell_final] - cum_t[:-1], cell_count[cell_final]) + np.arange(n)
     st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
     t_start, t_count = cum_t[st], cum_t[st + ct] - cum_t[st]
     nodes.start, nodes.count = [t_start], [t_count]
-    g_leaves = c_leaves
     depth = np.concatenate(nodes.depth)
     # Bottom levels: inside each cell, the best tree over its Morton order.
-    _cluster_trees(nodes, lo32[tri_order], hi32[tri_order], g_leaves, t_start[g_leaves],
-                   t_count[g_leaves], depth[g_leaves], int(cell_count.max()), leaf_size, trav_cost)
+    _cluster_trees(nodes, lo32, hi32, tri_order, c_leaves, t_start[c_leaves], t_count[c_leaves],
+                   depth[c_leaves], int(cell_count.max()), leaf_size, trav_cost)
     start = np.concatenate(nodes.start)
     count = np.concatenate(nodes.count)
     left = np.full(nodes.size, -1, np.int64)
     for parent, l_ids in zip(nodes.parent, nodes.left):
         left[parent] = l_ids
     right = np.where(left >= 0, left + 1, -1)
+    boxes = np.take(lo_m, tri_order, axis=0), np.take(hi_m, tri_order, axis=0)
     return order[tri_order], dict(start=start, count=count, left=left, right=right,
-                                  depth=np.concatenate(nodes.depth))
+                                  depth=np.concatenate(nodes.depth)), boxes
