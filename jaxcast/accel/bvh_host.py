@@ -7,9 +7,11 @@ This build runs its per-level passes over cells of up to eight triangles instead
 1. Sort the triangles once by the 63-bit Morton code of their centroids.
 2. Cut the sorted order into **cells**: one Morton cell each, at most ``CELL`` (8)
    triangles. A cell is a compact box, so a SAH plane rarely wants to cut through one.
-3. Binned SAH (all three axes, ``bins`` bins) over the cells, down to single cells
-   (optionally first over groups of cells, ``GROUP > CELL``; on the bunny that made
-   trees of 4% to 8% higher SAH cost for little time, so groups are off).
+3. Binned SAH (all three axes, ``bins`` bins) over the cells, down to single cells.
+   Nodes of more than ``GROUP_SPLIT`` groups (Morton runs of cells, at most ``GROUP``
+   triangles) are split over the groups instead: a plane through such a node moves few
+   groups that it cuts, and the levels over the groups touch fewer elements. (Groups
+   all the way down to single groups made trees of 4% to 8% higher SAH cost.)
 4. Inside each cell, the tree of least SAH cost among those whose nodes are contiguous
    ranges of the cell's Morton order, by interval dynamic programming vectorized over
    all cells (leaf or split decided by the same cost).
@@ -25,7 +27,8 @@ import numpy as np
 
 __all__ = ["build_topology", "morton_codes"]
 
-GROUP = 8  # most triangles in a group of cells
+GROUP = 64  # most triangles in a group of cells
+GROUP_SPLIT = 512  # nodes of more groups than this split over groups
 CELL = 8  # most triangles in a cell
 _BITS = 21  # per axis: 63-bit codes
 
@@ -224,16 +227,16 @@ def _size_class(count):
 
 
 def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, trav_cost,
-               leaf_size):
+               leaf_size, min_count=1):
     """Split nodes ``ids`` (element ranges ``start, count``) top-down by binned SAH
-    until each holds one element or the SAH makes it a leaf.
+    until each holds at most ``min_count`` elements or the SAH makes it a leaf.
 
-    Returns the element permutation, the ids of the one-element nodes and of the leaves
-    the SAH chose.
+    Returns the element permutation, the ids of the nodes of at most ``min_count``
+    elements and of the leaves the SAH chose.
     """
     perm = np.arange(lo.shape[0])
     leaves, sah_leaves = [], []
-    one = count <= 1
+    one = count <= min_count
     leaves.append(ids[one])
     # The live nodes' elements are kept node-contiguous and in place in ``x``: boxes
     # (rows 0 to 5) and weights (row 6), component-major, nodes grouped by size class
@@ -287,8 +290,8 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
         slot = np.full(2 * k, -1, np.int64)
         slot[split] = np.arange(child_ids.size)
         child = slot[2 * seg + ~go_left]
-        # Leaves and one-element children are final; the rest go on, grouped by class.
-        done = child_count <= 1
+        # Leaves and small children are done; the rest go on, grouped by class.
+        done = child_count <= min_count
         leaves.append(child_ids[done])
         live = ~done
         live_ids = np.flatnonzero(live)
@@ -296,8 +299,8 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
         new_off = np.full(child_ids.size, -1, np.int64)
         new_off[order] = np.cumsum(child_count[order]) - child_count[order]
         tgt = np.where(child >= 0, new_off[np.maximum(child, 0)], -1)
-        final = (tgt < 0) & (child >= 0)  # one-element children
-        perm[child_start[child[final]]] = el[final]
+        final = (tgt < 0) & (child >= 0)  # in children that are done
+        perm[child_start[child[final]] + rank[final]] = el[final]
         if leaf.any():
             in_leaf = child < 0
             perm[np.repeat(start[leaf], count[leaf]) + rank[in_leaf]] = el[in_leaf]
@@ -406,42 +409,38 @@ def build_topology(lo: np.ndarray, hi: np.ndarray, leaf_size: int, bins: int,
     code = code[order]
     lo_m, hi_m = np.take(lo, order, axis=0), np.take(hi, order, axis=0)  # Morton order
     lo32, hi32 = lo_m.astype(np.float32, copy=False), hi_m.astype(np.float32, copy=False)
-    # Cells: Morton cells of at most CELL triangles; groups: cells of at most
-    # GROUP // CELL cells (by the code of their first triangle). Both in Morton order.
+    # Cells: Morton cells of at most CELL triangles; groups: runs of at most
+    # GROUP // CELL cells in one Morton cell (by the code of their first triangle).
     cell = _cell_clusters(code, CELL)
     cell_count = np.diff(np.r_[cell, n])
-    group = _cell_clusters(code[cell], GROUP // CELL)  # GROUP == CELL: one cell each
+    group = _cell_clusters(code[cell], GROUP // CELL)
     del code
     group_count = np.diff(np.r_[group, cell.size])
     c_lo = np.minimum.reduceat(lo32, cell, axis=0)
     c_hi = np.maximum.reduceat(hi32, cell, axis=0)
+    g_lo = np.minimum.reduceat(c_lo, group, axis=0)
+    g_hi = np.maximum.reduceat(c_hi, group, axis=0)
+    g_w = np.add.reduceat(cell_count, group).astype(np.float64)
 
     nodes = _Nodes()
     zero = np.zeros(1, np.int64)
-    if group.size == cell.size:  # groups are the cells
-        root = nodes.add(zero, np.array([cell.size]), zero)
-        cell_final, c_leaves, _ = _sah_stage(nodes, c_lo, c_hi, cell_count.astype(np.float64), root,
-                                             zero, np.array([cell.size]), zero, bins, trav_cost, 0)
-    else:
-        g_lo = np.minimum.reduceat(c_lo, group, axis=0)
-        g_hi = np.maximum.reduceat(c_hi, group, axis=0)
-        g_w = np.add.reduceat(cell_count, group).astype(np.float64)
-        root = nodes.add(zero, np.array([group.size]), zero)
-        # Top levels: binned SAH over the groups, down to single groups.
-        perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, g_w, root, zero, np.array([group.size]),
-                                         zero, bins, trav_cost, 0)
-        # Node ranges in groups to ranges in cells (groups in their new order).
-        cum_c = np.r_[0, np.cumsum(group_count[perm_g])]
-        cell_perm = np.repeat(group[perm_g] - cum_c[:-1], group_count[perm_g]) + np.arange(cell.size)
-        st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
-        c_start, c_count = cum_c[st], cum_c[st + ct] - cum_c[st]
-        nodes.start, nodes.count = [c_start], [c_count]
-        depth = np.concatenate(nodes.depth)
-        # Middle levels: binned SAH over the cells of each group, down to single cells.
-        perm_c, c_leaves, _ = _sah_stage(
-            nodes, c_lo[cell_perm], c_hi[cell_perm], cell_count[cell_perm].astype(np.float64),
-            g_leaves, c_start[g_leaves], c_count[g_leaves], depth[g_leaves], bins, trav_cost, 0)
-        cell_final = cell_perm[perm_c]
+    root = nodes.add(zero, np.array([group.size]), zero)
+    # Top levels: binned SAH over the groups while a node holds many.
+    perm_g, g_leaves, _ = _sah_stage(nodes, g_lo, g_hi, g_w, root, zero, np.array([group.size]),
+                                     zero, bins, trav_cost, 0, min_count=GROUP_SPLIT)
+    # Node ranges in groups to ranges in cells (groups in their new order).
+    cum_c = np.r_[0, np.cumsum(group_count[perm_g])]
+    cell_perm = np.repeat(group[perm_g] - cum_c[:-1], group_count[perm_g]) + np.arange(cell.size)
+    st, ct = np.concatenate(nodes.start), np.concatenate(nodes.count)
+    c_start, c_count = cum_c[st], cum_c[st + ct] - cum_c[st]
+    nodes.start, nodes.count = [c_start], [c_count]
+    depth = np.concatenate(nodes.depth)
+    # Middle levels: binned SAH over the cells, down to single cells.
+    perm_c, c_leaves, _ = _sah_stage(
+        nodes, np.take(c_lo, cell_perm, axis=0), np.take(c_hi, cell_perm, axis=0),
+        cell_count[cell_perm].astype(np.float64), g_leaves, c_start[g_leaves], c_count[g_leaves],
+        depth[g_leaves], bins, trav_cost, 0)
+    cell_final = cell_perm[perm_c]
     # Node ranges in cells to ranges in triangles; triangles in Morton order in a cell.
     cum_t = np.r_[0, np.cumsum(cell_count[cell_final])]
     tri_order = np.repeat(cell[cell_final] - cum_t[:-1], cell_count[cell_final]) + np.arange(n)
