@@ -251,14 +251,16 @@ def _flatten(nodes: dict, leaf_size: int):
     number = np.full(left.shape, -1, np.int64)
     number[ids] = dfs
     kid = np.stack([left[pre], right[pre]], axis=1)  # (I, 2)
-    k_start, k_count = start[kid], count[kid]
-    children = np.where(internal[kid], number[kid],
-                        _leaf_code(k_start, np.maximum(k_count, 1))).astype(np.int32)
+    k_start, k_count = start[kid].astype(np.int32), count[kid].astype(np.int32)
+    is_int = internal[kid]
+    children = np.where(is_int, number[kid].astype(np.int32),
+                        np.int32(-1) - (k_start * np.int32(MAX_LEAF_SIZE) + (np.maximum(k_count, 1) - 1)))
     slot = np.arange(leaf_size, dtype=np.int32)
-    is_leaf = (children < 0)[..., None]
-    rows = np.where(is_leaf & (slot < k_count[..., None]),
-                    k_start.astype(np.int32)[..., None] + slot, np.int32(-1))
-    return children, rows, nodes["depth"][pre], kid
+    k_count[is_int] = 0
+    rows = np.empty((leaf_size,) + k_start.shape, np.int32)  # slot-major: contiguous passes
+    for j in range(leaf_size):
+        rows[j] = np.where(j < k_count, k_start + np.int32(j), np.int32(-1))
+    return children, np.ascontiguousarray(np.moveaxis(rows, 0, -1)), nodes["depth"][pre], kid
 
 
 def _depth_levels(depth: np.ndarray) -> tuple:
@@ -280,8 +282,8 @@ def _host_bounds(tri_lo: np.ndarray, tri_hi: np.ndarray, nodes: dict, children: 
     bottom-up from their children.
     """
     n_int = children.shape[0]
-    box = np.empty((n_int * 2, 6), tri_lo.dtype)  # per child slot: lo xyz hi xyz
-    leaf = np.flatnonzero(children.ravel() < 0)
+    flat = children.ravel()
+    leaf = np.flatnonzero(flat < 0)
     starts = nodes["start"][kid.ravel()[leaf]]
     # The leaves partition the rows: their starts in order without a sort.
     slot_at = np.empty(tri_lo.shape[0], np.int64)
@@ -290,18 +292,24 @@ def _host_bounds(tri_lo: np.ndarray, tri_hi: np.ndarray, nodes: dict, children: 
     first[starts] = True
     cuts = np.flatnonzero(first)
     at = slot_at[cuts]
-    box[at, :3] = np.minimum.reduceat(tri_lo, cuts, axis=0)
-    box[at, 3:] = np.maximum.reduceat(tri_hi, cuts, axis=0)
-    flat = children.ravel()
+    # Widening commutes with unions (it is monotonic), so only leaf boxes are widened.
+    leaf_lo, leaf_hi = kernels.widen_boxes(np.minimum.reduceat(tri_lo, cuts, axis=0),
+                                           np.maximum.reduceat(tri_hi, cuts, axis=0), np)
+    box_lo = np.empty((n_int * 2, 3), tri_lo.dtype)  # per child slot
+    box_hi = np.empty((n_int * 2, 3), tri_lo.dtype)
+    box_lo[at], box_hi[at] = leaf_lo, leaf_hi
+    del leaf_lo, leaf_hi
+    pair_lo, pair_hi = box_lo.reshape(n_int, 6), box_hi.reshape(n_int, 6)
     for ids in levels:  # deepest first: children are final before their parents
         slots = np.stack([2 * ids, 2 * ids + 1], axis=1).ravel()
         sub = flat[slots]
-        slots = slots[sub >= 0]
-        pair = box.reshape(n_int, 12)[sub[sub >= 0]]  # (n, 12): the child's two boxes
-        box[slots, :3] = np.minimum(pair[:, 0:3], pair[:, 6:9])
-        box[slots, 3:] = np.maximum(pair[:, 3:6], pair[:, 9:12])
-    lo, hi = kernels.widen_boxes(box[:, :3], box[:, 3:], np)
-    return np.concatenate([lo, hi], axis=-1).reshape(-1, 12)
+        inner = sub >= 0
+        slots, sub = slots[inner], sub[inner]
+        p = np.take(pair_lo, sub, axis=0)  # (n, 6): the child's two boxes
+        box_lo[slots] = np.minimum(p[:, :3], p[:, 3:])
+        p = np.take(pair_hi, sub, axis=0)
+        box_hi[slots] = np.maximum(p[:, :3], p[:, 3:])
+    return np.concatenate([box_lo, box_hi], axis=1).reshape(-1, 12)
 
 
 def _refit_bounds(coords, children, leaf_rows, levels, xp=jnp):
