@@ -47,13 +47,14 @@ _SPREAD = _spread_table(11)  # 21-bit coordinates in two lookups
 
 def _spread_bits(x: np.ndarray) -> np.ndarray:
     """Insert two zero bits between the low 21 bits of ``x`` (uint32 or uint64)."""
-    x = x.astype(np.uint32) & np.uint32(0x1FFFFF)
+    x = x.astype(np.uint32, copy=False) & np.uint32(0x1FFFFF)
     return _SPREAD[x & np.uint32(0x7FF)] | (_SPREAD[x >> np.uint32(11)] << np.uint64(33))
 
 
 def morton_codes(cent: np.ndarray) -> np.ndarray:
     """``(F,)`` uint64 Morton codes of points ``(F, 3)`` quantized to their bounding box."""
-    lo, hi = cent.min(axis=0), cent.max(axis=0)
+    lo = np.array([cent[:, d].min() for d in range(3)])  # per column: one pass each
+    hi = np.array([cent[:, d].max() for d in range(3)])
     extent = np.where(hi > lo, hi - lo, 1.0)
     q = ((cent - lo) * ((2**_BITS - 1) / extent)).astype(np.uint32)
     code = _spread_bits(q[:, 0]) << np.uint64(2)
@@ -101,10 +102,15 @@ def _cell_clusters(code: np.ndarray, max_size: int) -> np.ndarray:
     shift = levels[lo_i]
     new = np.empty(n, bool)
     new[0] = True
-    new[1:] = (diff >> np.uint64(shift)) != 0
-    idx = np.arange(n)
-    cell_start = np.maximum.accumulate(np.where(new, idx, 0))
-    return np.flatnonzero(new | ((idx - cell_start) % max_size == 0))
+    np.not_equal(diff >> np.uint64(shift), 0, out=new[1:])
+    del diff
+    # Cells of more than max_size codes are cut into runs of max_size.
+    starts = np.flatnonzero(new)
+    runs = (np.diff(np.r_[starts, n]) - 1) // max_size + 1
+    if (runs == 1).all():
+        return starts
+    first = np.cumsum(runs) - runs
+    return np.repeat(starts, runs) + (np.arange(runs.sum()) - np.repeat(first, runs)) * max_size
 
 
 def _area(lo, hi):
@@ -319,14 +325,14 @@ def _cluster_trees(nodes: _Nodes, lo, hi, rows_of, ids, start, count, depth, siz
                    trav_cost):
     """Below nodes ``ids``, each over a cluster of at most ``size`` triangles (range
     ``start, count`` of the final order; triangle boxes ``lo[rows_of], hi[rows_of]``
-    ``(F, 3)`` in that order): the tree of least
-    SAH cost among all trees whose nodes are contiguous ranges of the cluster's order.
+    ``(F, 3)`` in that order): the tree of least SAH cost among all trees whose nodes
+    are contiguous ranges of the cluster's order.
 
     Interval dynamic programming, vectorized over the clusters: ``cost[i, m]`` is the
     least cost of a subtree over the ``m`` triangles from position ``i``:
     ``A * m`` as one leaf (``m <= leaf_size``), or ``trav_cost * A`` plus the best
-    ``cost[i, l] + cost[i + l, m - l]``. About ``size**2 / 2`` elementwise steps over the
-    clusters of at least ``m`` triangles for each ``m``; the triangles never move.
+    ``cost[i, l] + cost[i + l, m - l]``. About ``size**3 / 6`` elementwise steps, each
+    over the clusters that hold its range; the triangles never move.
     """
     big = count > 1  # a one-triangle cluster is a leaf already
     ids, start, count, depth = ids[big], start[big], count[big], depth[big]
@@ -337,37 +343,41 @@ def _cluster_trees(nodes: _Nodes, lo, hi, rows_of, ids, start, count, depth, siz
     if not c:
         return
     n_at_least = np.searchsorted(-count, -np.arange(size + 2), side="right")  # clusters with >= m
-    pos = np.arange(size)[:, None]
-    rows = start + np.minimum(pos, count - 1)  # (size, C); past the end: repeat the last
-    rows = np.take(rows_of, rows)
-    # (3, size, C): each coordinate's rows contiguous for the elementwise steps.
-    t_lo = np.ascontiguousarray(np.take(lo, rows, axis=0).transpose(2, 0, 1))
-    t_hi = np.ascontiguousarray(np.take(hi, rows, axis=0).transpose(2, 0, 1))
     # Ranges of m triangles from position i, for every i at once: row off[m] + i.
     off = np.r_[0, 0, np.cumsum(np.arange(size, 0, -1))]
-    cost = np.empty((off[-1], c), np.float32)
+    cost = np.empty((off[-1], c), np.float32)  # entries past a cluster's end stay unset
     choice = np.zeros((off[-1], c), np.int8)  # left child's size; 0: one leaf
-    b_lo, b_hi = t_lo, t_hi
-    cost[off[1]:off[2]] = _area_t(b_lo, b_hi)
+    # (3, size, C): triangle i of each cluster; each coordinate's rows contiguous.
+    t_lo = np.empty((3, size, c), np.float32)
+    t_hi = np.empty((3, size, c), np.float32)
+    for i in range(size):
+        w = n_at_least[i + 1]
+        rows = np.take(rows_of, start[:w] + i)
+        t_lo[:, i, :w] = np.take(lo, rows, axis=0).T
+        t_hi[:, i, :w] = np.take(hi, rows, axis=0).T
+        cost[off[1] + i, :w] = _area_t(t_lo[:, i, :w], t_hi[:, i, :w])
+    b_lo, b_hi = t_lo.copy(), t_hi.copy()  # row i: the box of the range from i, in place
     for m in range(2, size + 1):
-        k = size - m + 1  # ranges of m triangles start at 0 .. k - 1
-        w = n_at_least[m]
-        b_lo = np.minimum(b_lo[:, :k, :w], t_lo[:, m - 1:, :w])
-        b_hi = np.maximum(b_hi[:, :k, :w], t_hi[:, m - 1:, :w])
-        a_m = _area_t(b_lo, b_hi)
-        best = np.full((k, w), np.inf, np.float32)
-        pick = np.zeros((k, w), np.int8)
-        for left in range(1, m):
-            split = cost[off[left]:off[left] + k, :w] + cost[off[m - left] + left:off[m - left] + left + k, :w]
-            np.copyto(pick, np.int8(left), where=split < best)
-            np.minimum(best, split, out=best)
-        best += trav_cost * a_m
-        if m <= leaf_size:
-            leaf_cost = a_m * m
-            leaf = leaf_cost <= best
-            np.copyto(pick, np.int8(0), where=leaf)
-            np.minimum(best, leaf_cost, out=best)
-        cost[off[m]:off[m + 1], :w], choice[off[m]:off[m + 1], :w] = best, pick
+        for i in range(size - m + 1):
+            w = n_at_least[m + i]  # the clusters holding the range of m from i
+            if not w:
+                break
+            lo_i, hi_i = b_lo[:, i, :w], b_hi[:, i, :w]
+            np.minimum(lo_i, t_lo[:, i + m - 1, :w], out=lo_i)
+            np.maximum(hi_i, t_hi[:, i + m - 1, :w], out=hi_i)
+            a_m = _area_t(lo_i, hi_i)
+            best = np.full(w, np.inf, np.float32)
+            pick = np.zeros(w, np.int8)
+            for left in range(1, m):
+                split = cost[off[left] + i, :w] + cost[off[m - left] + i + left, :w]
+                np.copyto(pick, np.int8(left), where=split < best)
+                np.minimum(best, split, out=best)
+            best += trav_cost * a_m
+            if m <= leaf_size:
+                leaf_cost = a_m * m
+                np.copyto(pick, np.int8(0), where=leaf_cost <= best)
+                np.minimum(best, leaf_cost, out=best)
+            cost[off[m] + i, :w], choice[off[m] + i, :w] = best, pick
     del cost, t_lo, t_hi, b_lo, b_hi
     # Emit the chosen trees top-down, all clusters at once.
     clus, first, m = np.arange(c), np.zeros(c, np.int64), count.astype(np.int64)
