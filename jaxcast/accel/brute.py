@@ -35,7 +35,9 @@ class BruteForce(Accelerator):
 
     @classmethod
     @accepts_meshes
-    def build(cls, mesh: Mesh, per_step: int = 8) -> "BruteForce":
+    def build(cls, mesh: Mesh, per_step: int = 2) -> "BruteForce":
+        """All of ``mesh``'s triangles, tested ``per_step`` per loop iteration (unrolled:
+        more per step compiles larger programs and ran no faster on the CPU)."""
         if not isinstance(mesh, Mesh):
             raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
         per_step = check_int("per_step", per_step, 1)

@@ -12,8 +12,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._shapes import pad_rows
 from ..geometry import float_dtype
-from ..rays import as_points, unchecked_rays
+from ..rays import EMPTY_TMAX, EMPTY_TMIN, as_points, unchecked_rays
 from .accumulators import (DEDUP_ULPS, AnyAccumulator, ClosestAccumulator,
                            KNearestAccumulator, coordinate_scale)
 from .driver import (DEFAULT_POOL_SIZE, check_positive_int, check_query, check_rays,
@@ -32,6 +33,13 @@ CONTAINS_DIRECTIONS = np.array([
     [-0.7212152286, 0.1549738411, 0.6751329877],
     [0.2213548910, -0.8713921517, 0.4379021563],
 ])
+
+
+def _padded_rays(rays, size: int):
+    """``rays`` followed by empty rays (``tmin > tmax``: they miss at once) up to ``size``."""
+    return unchecked_rays(pad_rows(rays.origins, size, 0), pad_rows(rays.directions, size, 1),
+                          pad_rows(jnp.broadcast_to(rays.tmin, (rays.count,)), size, EMPTY_TMIN),
+                          pad_rows(jnp.broadcast_to(rays.tmax, (rays.count,)), size, EMPTY_TMAX))
 
 
 def _hits_of_rows(accel, rays, t_found, row, prim_of_row=None) -> Hits:
@@ -103,7 +111,8 @@ def closest_hit(accel: Any, rays: Any, kernel: str = "watertight", *,
     rays = check_rays(rays)
     if rays.count == 0:
         return _empty_hits(compute_dtype(accel, rays), (0,))
-    return dispatch(_closest_hit, accel, rays, kernel=kernel, pool_size=pool_size)
+    return dispatch(_closest_hit, accel, rays, pad=_padded_rays, kernel=kernel,
+                    pool_size=pool_size)
 
 
 def any_hit(accel: Any, rays: Any, kernel: str = "watertight", *,
@@ -117,7 +126,8 @@ def any_hit(accel: Any, rays: Any, kernel: str = "watertight", *,
     rays = check_rays(rays)
     if rays.count == 0:
         return jnp.zeros((0,), bool)
-    return dispatch(_any_hit, accel, rays, kernel=kernel, pool_size=pool_size)
+    return dispatch(_any_hit, accel, rays, pad=_padded_rays, kernel=kernel,
+                    pool_size=pool_size)
 
 
 def all_hits(accel: Any, rays: Any, max_hits: int = 8, kernel: str = "watertight", *,
@@ -156,7 +166,7 @@ def all_hits(accel: Any, rays: Any, max_hits: int = 8, kernel: str = "watertight
     max_hits = check_positive_int("max_hits", max_hits)
     if rays.count == 0:
         return _empty_hits(compute_dtype(accel, rays), (0, max_hits))
-    return dispatch(_all_hits, accel, rays, max_hits=max_hits, kernel=kernel,
+    return dispatch(_all_hits, accel, rays, pad=_padded_rays, max_hits=max_hits, kernel=kernel,
                     pool_size=pool_size)
 
 

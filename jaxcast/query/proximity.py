@@ -29,6 +29,7 @@ from ..geometry import float_dtype, is_concrete
 from ..rays import as_points
 from .accumulators import NearestPointAccumulator
 from .driver import DEFAULT_POOL_SIZE, check_query, trace
+from .._shapes import pad_rows
 from .sharding import _kept_while_alive, dispatch, is_traced
 
 __all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals",
@@ -221,6 +222,15 @@ def feature_normals(accel: Any) -> jax.Array:
     return _kept_while_alive(_NORMALS, accel, ("normals", id(accel)), make)
 
 
+
+def _padded_points(batch, size: int):
+    """``(points, max_distance)`` padded to ``size`` rows with the last point and a
+    ``max_distance`` of 0 (traversal then prunes at once)."""
+    points, max_distance = batch
+    filler = jnp.repeat(points[-1:], size - points.shape[0], axis=0)
+    return jnp.concatenate([points, filler]), pad_rows(max_distance, size, 0)
+
+
 def _check_point_query(accel, points, max_distance, pool_size):
     pool_size = check_query(accel, None, pool_size)
     accel.point_traversal()  # ValueError for structures without one
@@ -275,7 +285,8 @@ def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     if n == 0:
         return ClosestPoint(jnp.zeros((0, 3), dtype), jnp.zeros((0,), dtype),
                             jnp.zeros((0,), jnp.int32), jnp.zeros((0,), dtype), jnp.zeros((0,), dtype))
-    return dispatch(_closest_point, accel, (points, max_distance), pool_size=pool_size)
+    return dispatch(_closest_point, accel, (points, max_distance),
+                    pad=_padded_points, pool_size=pool_size)
 
 
 def distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
@@ -305,4 +316,5 @@ def signed_distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     n = points.shape[0]
     if n == 0:
         return jnp.zeros((0,), dtype)
-    return dispatch(_signed_distance, with_normals(accel), (points, max_distance), pool_size=pool_size)
+    return dispatch(_signed_distance, with_normals(accel), (points, max_distance),
+                    pad=_padded_points, pool_size=pool_size)

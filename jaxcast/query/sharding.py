@@ -16,7 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["dispatch", "traversal_view", "is_traced"]
+__all__ = ["dispatch", "traversal_view", "is_traced", "batch_bucket"]
 
 
 def _batch_sharding(batch: Any):
@@ -89,18 +89,44 @@ def traversal_view(accel: Any) -> Any:
     return _kept_while_alive(_VIEWS, accel, id(accel), concrete_view)
 
 
-def dispatch(impl, accel: Any, batch: Any, **static) -> Any:
+def batch_bucket(n: int) -> int:
+    """The batch size a concrete batch of ``n`` rays or points is padded to: 64 for up
+    to 64, else ``n`` rounded up to a sixteenth of the next power of two (at most 1/8
+    more work), so batches of similar sizes share one compiled program."""
+    if n <= 64:
+        return 64
+    step = (1 << (n - 1).bit_length()) // 16
+    return -(-n // step) * step
+
+
+def _edge_padded(batch: Any, size: int) -> Any:
+    """``batch`` with its last row repeated up to ``size`` rows (every leaf)."""
+    def pad(x):
+        return jax.numpy.concatenate([x, jax.numpy.repeat(x[-1:], size - x.shape[0], axis=0)])
+
+    return jax.tree_util.tree_map(pad, batch)
+
+
+def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any:
     """``impl(view, batch, **static)``, per device when the batch (rays or points) is
     sharded along its leading axis.
 
     Sharded batches run under ``shard_map``: each device traverses its own part with the
     accelerator replicated, and results come back sharded the same way. Anything else
-    (one device, or values inside a caller's ``jit``) runs as one program.
+    (one device, or values inside a caller's ``jit``) runs as one program. A concrete
+    batch on one device is padded to :func:`batch_bucket` rows by ``pad(batch, size)``
+    (its last row repeated, unless the query passes cheaper filler) and the results
+    cut back, so eager calls of nearby sizes do not each compile.
     """
     original, accel = accel, traversal_view(accel)
     split = _batch_sharding(batch)
     if split is None:
-        return impl(accel, batch, **static)
+        count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+        size = batch_bucket(count)
+        if is_traced(batch) or size == count:
+            return impl(accel, batch, **static)
+        out = impl(accel, pad(batch, size), **static)
+        return jax.tree_util.tree_map(lambda x: x[:count], out)
     mesh, axis = split
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
     fn = _sharded_query(impl, mesh, axis, tuple(sorted(static.items())), count)
