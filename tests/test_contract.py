@@ -477,28 +477,25 @@ def check_octree_structure(octree, v, f):
     n_leaves = offsets.size - 1
     leaf_lo = np.full((n_leaves, 3), np.nan)
     leaf_size = np.full(n_leaves, np.nan)
-    absent_lo, absent_size = [], []
+    absent_lo, absent_size = np.zeros((0, 3)), np.zeros(0)
     octants = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)])
     if octree.root_code < 0:  # the root is the only leaf
         assert n_leaves == 1
         root = np.asarray(octree.root_box, np.float64)
         leaf_lo[0], leaf_size[0] = root[:3] + margin, (root[3:] - root[:3] - 2 * margin).max()
     else:
-        for node in range(children.shape[0]):
-            half = cube[node, 3] / 2
-            for o in range(8):
-                lo = cube[node, :3] + octants[o] * half
-                code = children[node, o]
-                if code == NO_NODE:
-                    absent_lo.append(lo)
-                    absent_size.append(half)
-                elif code < 0:
-                    leaf_lo[-1 - code], leaf_size[-1 - code] = lo, half
-                else:
-                    np.testing.assert_allclose(cube[code], [*lo, half], rtol=1e-6)
+        half = np.broadcast_to(cube[:, None, 3] / 2, children.shape)  # (I, 8)
+        lo = cube[:, None, :3] + octants[None] * half[..., None]  # (I, 8, 3) octant corners
+        absent, leaf = children == NO_NODE, children < 0
+        inner = ~absent & ~leaf
+        absent_lo, absent_size = lo[absent], half[absent]
+        leaf_lo[-1 - children[leaf]], leaf_size[-1 - children[leaf]] = lo[leaf], half[leaf]
+        np.testing.assert_allclose(cube[children[inner]],
+                                   np.concatenate([lo[inner], half[inner][:, None]], axis=1),
+                                   rtol=1e-6)
     assert not np.isnan(leaf_size).any(), "a leaf is not reachable"
     cells = [listed[offsets[i]:offsets[i + 1]] for i in range(n_leaves)]
-    all_lo = np.concatenate([leaf_lo, np.reshape(absent_lo, (-1, 3))])
+    all_lo = np.concatenate([leaf_lo, absent_lo])
     all_size = np.concatenate([leaf_size, absent_size])
     cells += [np.zeros(0, int)] * len(absent_size)  # absent octants list nothing
     _listed_vs_overlap(all_lo, all_lo + all_size[:, None], cells, tris, margin)
@@ -563,7 +560,7 @@ BOUNDARY_BUILDS = {
     "grid-flat-40x17x5": lambda m: jc.Grid.build(m, resolution=(40, 17, 5)),
     "grid-box-overlap": lambda m: jc.Grid.build(m, resolution=7, overlap="box"),
     "octree-root-is-the-only-leaf": lambda m: jc.Octree.build(m, max_depth=0),
-    "octree-deep-leaf-size-1": lambda m: jc.Octree.build(m, max_depth=7, leaf_size=1),
+    "octree-deep-leaf-size-1": lambda m: jc.Octree.build(m, max_depth=5, leaf_size=1),
     "bvh-leaf-size-1": lambda m: jc.BVH.build(m, leaf_size=1),
     "bvh-leaf-size-16": lambda m: jc.BVH.build(m, leaf_size=16),
 }

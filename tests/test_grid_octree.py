@@ -54,13 +54,13 @@ def small():
 
 
 # --- agreement ---------------------------------------------------------------------------
-@pytest.mark.parametrize("resolution", [None, 9])
+@pytest.mark.parametrize("resolution", [None, pytest.param(9, marks=pytest.mark.slow)])
 def test_grid_fandisk(fandisk, fandisk_rays, resolution):
     grid = jc.Grid.build(fandisk, resolution=resolution)
     _check_against_reference(grid, fandisk, *fandisk_rays)
 
 
-@pytest.mark.parametrize("max_depth,leaf_size", [(None, 8), (3, 4)])
+@pytest.mark.parametrize("max_depth,leaf_size", [(None, 8), pytest.param(3, 4, marks=pytest.mark.slow)])
 def test_octree_fandisk(fandisk, fandisk_rays, max_depth, leaf_size):
     octree = jc.Octree.build(fandisk, max_depth=max_depth, leaf_size=leaf_size)
     _check_against_reference(octree, fandisk, *fandisk_rays)
@@ -126,7 +126,8 @@ def _trap_scene(resolution):
     return tris.reshape(-1, 3), np.arange(12).reshape(4, 3), c
 
 
-@pytest.mark.parametrize("resolution", [3, 4, 7, 16])
+@pytest.mark.parametrize("resolution", [3, 16, pytest.param(4, marks=pytest.mark.slow),
+                                        pytest.param(7, marks=pytest.mark.slow)])
 def test_voxel_membership_trap(resolution):
     v, f, c = _trap_scene(resolution)
     mesh = _mesh(v, f)
@@ -185,7 +186,7 @@ def _axis_rays(mesh, resolution):
     return np.concatenate([o, miss_o]), np.concatenate([d, miss_d])
 
 
-@pytest.mark.parametrize("resolution", [4, 16])
+@pytest.mark.parametrize("resolution", [pytest.param(4, marks=pytest.mark.slow), 16])
 def test_axis_aligned_and_grid_plane_rays(fandisk, resolution):
     grid = jc.Grid.build(fandisk, resolution=(resolution,) * 3)
     octree = jc.Octree.build(fandisk, max_depth=int(np.log2(resolution)), leaf_size=1)

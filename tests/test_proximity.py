@@ -258,7 +258,7 @@ def test_gradients_match_finite_differences(wrt):
         if wrt == "points":  # d distance / d point: the unit vector from the closest point
             r = jc.closest_point(bvh, points)
             unit = (points - np.asarray(r.point)) / np.asarray(r.distance)[:, None]
-            gd = jax.grad(lambda p: jnp.sum(jc.distance(bvh, p)))(jnp.asarray(points))
+            gd = jax.jit(jax.grad(lambda p: jnp.sum(jc.distance(bvh, p))))(jnp.asarray(points))
             np.testing.assert_allclose(gd, unit, atol=1e-9)
 
 

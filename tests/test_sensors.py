@@ -101,7 +101,7 @@ def test_look_at_under_vmap_jit_and_grad(floor_bvh):
 
     depth_jit = jax.jit(depth)  # one compile, reused for the finite differences
     np.testing.assert_allclose(float(depth_jit(eyes[0], target)), float(jnp.sum(hits.t[0])), rtol=1e-6)
-    g_eye, g_target = jax.grad(depth, argnums=(0, 1))(eyes[0], target)
+    g_eye, g_target = jax.jit(jax.grad(depth, argnums=(0, 1)))(eyes[0], target)
     for g, x, which in ((g_eye, eyes[0], 0), (g_target, target, 1)):
         assert bool(jnp.all(jnp.isfinite(g)))
         for axis in range(3):

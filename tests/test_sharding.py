@@ -10,6 +10,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 SCRIPT = textwrap.dedent("""
     import numpy as np, jax, jax.numpy as jnp, trimesh
     import jaxcast as jc
@@ -108,6 +110,7 @@ def test_sharded_rays_match_single_device():
     assert "SHARDED_OK" in out.stdout
 
 
+@pytest.mark.slow
 def test_rays_sharded_over_two_processes_match_each_process_alone():
     with socket.socket() as sock:  # a free port for the coordinator
         sock.bind(("127.0.0.1", 0))

@@ -83,7 +83,8 @@ def per_ray_distances(origins, directions, index_ray, locations, n, merge=None):
 
 
 # The second repo mesh adds compiles but no new kind of case: slow only.
-MESH_PARAMS = [pytest.param(n, marks=pytest.mark.slow) if n == "rocker-arm" else n for n in MESHES]
+MESH_PARAMS = [pytest.param(n, marks=pytest.mark.slow) if n in ("rocker-arm", "fandisk") else n
+               for n in MESHES]
 
 
 @pytest.mark.parametrize("name", MESH_PARAMS)
@@ -452,7 +453,8 @@ def installed_primitives():
         return {name: make() for name, make in PRIMITIVES.items()}
 
 
-@pytest.mark.parametrize("name", list(PRIMITIVES))
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in ("Cylinder", "Capsule")
+                                  else n for n in PRIMITIVES])
 def test_primitives_match_numpy_engine(installed_primitives, name):
     """trimesh builds a primitive's engine before the primitive has vertices: jaxcast's
     engine reads the mesh only at its first query."""
