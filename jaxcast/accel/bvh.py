@@ -255,7 +255,6 @@ def _flatten(nodes: dict, leaf_size: int):
     is_int = internal[kid]
     children = np.where(is_int, number[kid].astype(np.int32),
                         np.int32(-1) - (k_start * np.int32(MAX_LEAF_SIZE) + (np.maximum(k_count, 1) - 1)))
-    slot = np.arange(leaf_size, dtype=np.int32)
     k_count[is_int] = 0
     rows = np.empty((leaf_size,) + k_start.shape, np.int32)  # slot-major: contiguous passes
     for j in range(leaf_size):
@@ -292,9 +291,15 @@ def _host_bounds(tri_lo: np.ndarray, tri_hi: np.ndarray, nodes: dict, children: 
     first[starts] = True
     cuts = np.flatnonzero(first)
     at = slot_at[cuts]
+    # Leaves hold few rows: their boxes row by row (a reduceat pays per leaf).
+    size = np.diff(np.r_[cuts, tri_lo.shape[0]])
+    leaf_lo, leaf_hi = np.take(tri_lo, cuts, axis=0), np.take(tri_hi, cuts, axis=0)
+    for j in range(1, int(size.max())):
+        more = np.flatnonzero(size > j)
+        leaf_lo[more] = np.minimum(leaf_lo[more], np.take(tri_lo, cuts[more] + j, axis=0))
+        leaf_hi[more] = np.maximum(leaf_hi[more], np.take(tri_hi, cuts[more] + j, axis=0))
     # Widening commutes with unions (it is monotonic), so only leaf boxes are widened.
-    leaf_lo, leaf_hi = kernels.widen_boxes(np.minimum.reduceat(tri_lo, cuts, axis=0),
-                                           np.maximum.reduceat(tri_hi, cuts, axis=0), np)
+    leaf_lo, leaf_hi = kernels.widen_boxes(leaf_lo, leaf_hi, np)
     box_lo = np.empty((n_int * 2, 3), tri_lo.dtype)  # per child slot
     box_hi = np.empty((n_int * 2, 3), tri_lo.dtype)
     box_lo[at], box_hi[at] = leaf_lo, leaf_hi

@@ -113,11 +113,6 @@ def _cell_clusters(code: np.ndarray, max_size: int) -> np.ndarray:
     return np.repeat(starts, runs) + (np.arange(runs.sum()) - np.repeat(first, runs)) * max_size
 
 
-def _area(lo, hi):
-    d = np.maximum(hi - lo, 0.0)
-    return d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0]
-
-
 def _area_t(lo, hi):  # boxes along the first axis
     d = np.maximum(hi - lo, 0.0)
     return d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
