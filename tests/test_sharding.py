@@ -35,8 +35,8 @@ SCRIPT = textwrap.dedent("""
     np.testing.assert_array_equal(np.asarray(jc.any_hit(bvh, rays)), np.asarray(single_any))
     assert (np.asarray(single.prim) >= 0).sum() > 50
 
-    # Rays built from sharded arrays stay sharded, limits included (they used to be
-    # copied to one device, so the query silently ran on one device).
+    # Rays built from sharded arrays stay sharded, limits included (a copy to one device
+    # would silently run the query on one device).
     built = jc.Rays(jax.device_put(o, spec), jax.device_put(d, spec), tmax=jnp.float32(50))
     for x in (built.origins, built.directions, built.tmin, built.tmax):
         assert x.sharding.is_equivalent_to(spec, x.ndim), x.sharding
@@ -66,7 +66,7 @@ SCRIPT = textwrap.dedent("""
     np.testing.assert_array_equal(np.asarray(traced.prim), np.asarray(single.prim))
     np.testing.assert_array_equal(np.asarray(traced.t), np.asarray(single.t))
     # A traced accelerator with concrete sharded rays (closed over) is replicated by a
-    # sharding constraint (it used to ask the tracer for its sharding).
+    # sharding constraint (a tracer cannot be asked for its sharding).
     by_accel = jax.jit(lambda b: jc.closest_hit(b, rays).t)(bvh)
     np.testing.assert_array_equal(np.asarray(by_accel), np.asarray(single.t))
     with jax.set_mesh(mesh):
