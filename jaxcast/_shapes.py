@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["bucket", "pad_rows"]
+__all__ = ["bucket", "pad_rows", "pad_rows_with_last"]
 
 
 def bucket(n: int, smallest: int = 1) -> int:
@@ -20,3 +20,10 @@ def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:
         return x
     filler = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, x.dtype)
     return jnp.concatenate([x, filler])
+
+
+def pad_rows_with_last(x: jax.Array, rows: int) -> jax.Array:
+    """``x`` with its last row repeated up to ``rows`` rows."""
+    if rows == x.shape[0]:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], rows - x.shape[0], axis=0)])

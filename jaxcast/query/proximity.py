@@ -29,7 +29,7 @@ from ..geometry import float_dtype, is_concrete
 from ..rays import as_points
 from .accumulators import NearestPointAccumulator
 from .driver import DEFAULT_POOL_SIZE, check_query, trace
-from .._shapes import pad_rows
+from .._shapes import pad_rows, pad_rows_with_last
 from .sharding import _kept_while_alive, dispatch, is_traced
 
 __all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals",
@@ -227,8 +227,7 @@ def _padded_points(batch, size: int):
     """``(points, max_distance)`` padded to ``size`` rows with the last point and a
     ``max_distance`` of 0 (traversal then prunes at once)."""
     points, max_distance = batch
-    filler = jnp.repeat(points[-1:], size - points.shape[0], axis=0)
-    return jnp.concatenate([points, filler]), pad_rows(max_distance, size, 0)
+    return pad_rows_with_last(points, size), pad_rows(max_distance, size, 0)
 
 
 def _check_point_query(accel, points, max_distance, pool_size):

@@ -16,6 +16,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from .._shapes import pad_rows_with_last
+
 __all__ = ["dispatch", "traversal_view", "is_traced", "batch_bucket"]
 
 
@@ -101,10 +103,7 @@ def batch_bucket(n: int) -> int:
 
 def _edge_padded(batch: Any, size: int) -> Any:
     """``batch`` with its last row repeated up to ``size`` rows (every leaf)."""
-    def pad(x):
-        return jax.numpy.concatenate([x, jax.numpy.repeat(x[-1:], size - x.shape[0], axis=0)])
-
-    return jax.tree_util.tree_map(pad, batch)
+    return jax.tree_util.tree_map(lambda x: pad_rows_with_last(x, size), batch)
 
 
 def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any:
