@@ -1,6 +1,6 @@
 """Shared fixtures, the accelerator registry, and the no-silent-skip rule.
 
-Compiles are the slow part of this suite on small machines, so meshes, accelerators and
+Compiles are the slow part of this suite on small machines (see ``TEST_XLA_FLAGS``), so meshes, accelerators and
 ray batches are built once per session and tests reuse the same shapes (a jitted query
 compiles once per accelerator layout and ray count). Every test module takes its meshes,
 rays and references from here and from :mod:`jaxcast.testing`; none defines its own.
@@ -17,6 +17,15 @@ suite green.
 """
 
 from __future__ import annotations
+
+import os
+
+# XLA's CPU compiler spends most of this suite's time; these two options halve it here
+# (legacy loop emitters, fewer LLVM passes) and leave every float operation the same.
+# Set JAXCAST_TEST_XLA_DEFAULTS=1 to run the suite with XLA's default options.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+if not os.environ.get("JAXCAST_TEST_XLA_DEFAULTS"):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 import numpy as np
 import pytest
