@@ -27,9 +27,13 @@ import trimesh
 import jaxcast as jc
 from conftest import ACCELERATORS
 from jaxcast.accel.base import Accelerator
+from jaxcast.query.sharding import batch_bucket
 from jaxcast.testing import brute_force, hit_distances, random_rays, triangle_box_overlap
 
-N = 512  # rays per contract batch: one compiled program per accelerator and query
+N = 512  # rays (and points) per contract scene
+# Queries run on slices of CHUNK rays: a batch of one pads to the same bucket
+# (batch_bucket), so each accelerator and query compiles one program for all checks.
+CHUNK = batch_bucket(1)
 MAX_HITS = 8
 REL_T = 1e-5
 AMBIGUOUS = 1e-4  # barycentric margin within which float32 may decide either way
@@ -148,8 +152,15 @@ def _assert_some_hit_some_missed(hit):
     assert hit.any() and not hit.all(), f"{hit.sum()} of {hit.size} rays hit: nothing compared"
 
 
+def _chunked(call, sel):
+    """``call(rows)`` on slices of :data:`CHUNK` of the rows ``sel``, concatenated."""
+    rows = np.arange(N)[sel]
+    parts = [call(rows[i:i + CHUNK]) for i in range(0, rows.size, CHUNK)]
+    return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *parts)
+
+
 def check_closest_hit(accel, scene, sel):
-    hits = jc.closest_hit(accel, _rays(scene, sel))
+    hits = _chunked(lambda rows: jc.closest_hit(accel, _rays(scene, rows)), sel)
     t_ref, p_ref, u_ref, v_ref = (x[sel] for x in scene.ref)
     clear = scene.clear[sel]
     assert clear.mean() > 0.85, clear.mean()
@@ -167,7 +178,7 @@ def check_closest_hit(accel, scene, sel):
 
 
 def check_any_hit(accel, scene, sel):
-    got = np.asarray(jc.any_hit(accel, _rays(scene, sel)))
+    got = _chunked(lambda rows: jc.any_hit(accel, _rays(scene, rows)), sel)
     want = scene.ref[1][sel] >= 0
     clear = scene.clear[sel]
     _assert_some_hit_some_missed(want[clear])
@@ -176,7 +187,7 @@ def check_any_hit(accel, scene, sel):
 
 
 def check_all_hits(accel, scene, sel):
-    hits = jc.all_hits(accel, _rays(scene, sel), max_hits=MAX_HITS)
+    hits = _chunked(lambda rows: jc.all_hits(accel, _rays(scene, rows), max_hits=MAX_HITS), sel)
     t = np.asarray(hits.t)
     assert t.shape == (int(np.size(np.arange(N)[sel])), MAX_HITS)
     clear = scene.clear[sel]
@@ -198,7 +209,7 @@ def check_all_hits(accel, scene, sel):
 
 
 def check_count_hits(accel, scene, sel):
-    got = np.asarray(jc.count_hits(accel, _rays(scene, sel), max_hits=MAX_HITS))
+    got = _chunked(lambda rows: jc.count_hits(accel, _rays(scene, rows), max_hits=MAX_HITS), sel)
     assert got.dtype == np.int32
     clear = scene.clear[sel]
     count = scene.count[sel]
@@ -210,7 +221,7 @@ def check_count_hits(accel, scene, sel):
 def check_contains(accel, scene, sel):
     if not scene.closed:
         return None  # inside is defined for closed meshes only
-    got = np.asarray(jc.contains(accel, scene.points[sel]))
+    got = _chunked(lambda rows: jc.contains(accel, scene.points[rows]), sel)
     want = scene.inside[sel]
     _assert_some_hit_some_missed(want)
     np.testing.assert_array_equal(got, want)
@@ -285,14 +296,7 @@ def test_one_ray_batch_equals_the_same_ray_in_a_batch(accel_name, query):
                  "count_hits": lambda: jc.count_hits(accel, _rays(scene, sel), max_hits=MAX_HITS),
                  }[query]()
         for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(full)):
-            a, b = np.asarray(a), np.asarray(b)[sel]
-            if query == "all_hits" and a.dtype.kind == "f":
-                # all_hits re-evaluates N * k slots, which XLA fuses differently per
-                # batch shape (multiply-add contraction): t, u, v may differ by a few
-                # ulps of the products they are differences of.
-                np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-            else:
-                np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[sel])
 
 
 @pytest.mark.parametrize("query", list(EMPTY))
@@ -331,7 +335,7 @@ def test_refit_follows_moved_vertices(accel_name):
     step = _refit_step(accel, scene)
     moved = (scene.v + np.random.default_rng(0).uniform(-1, 1, scene.v.shape) * step).astype(np.float32)
     refit = accel.refit(moved)
-    hits = jc.closest_hit(refit, scene.rays)
+    hits = _chunked(lambda rows: jc.closest_hit(refit, _rays(scene, rows)), slice(None))
     t_ref, p_ref, _, _ = brute_force(moved.astype(np.float64), scene.f, scene.o, scene.d,
                                      scene.tmin, scene.tmax)
     grow = brute_force(moved.astype(np.float64), scene.f, scene.o, scene.d, scene.tmin, scene.tmax,
