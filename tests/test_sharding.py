@@ -1,4 +1,4 @@
-"""Rays sharded over two host CPU devices give the same answers as one device.
+"""Rays and points sharded over two host CPU devices give the same answers as one device.
 
 The device count must be set before JAX starts, so the check runs in its own process."""
 
@@ -72,6 +72,21 @@ SCRIPT = textwrap.dedent("""
     with jax.set_mesh(mesh):
         explicit_grad = jax.grad(depth)(jax.device_put(o, spec))
     np.testing.assert_allclose(np.asarray(explicit_grad), grad, rtol=1e-6)
+
+    # Sharded points: the broadcast max_distance joins their split (shard_map takes
+    # every leaf split the same way), and answers equal one device's.
+    pts = (rng.normal(size=(512, 3)) * 1.5).astype(np.float32)
+    near = jc.closest_point(bvh, pts)
+    spts = jax.device_put(pts, spec)
+    for limit in (np.inf, 0.5):
+        got = jc.closest_point(bvh, spts, max_distance=limit)
+        want = jc.closest_point(bvh, pts, max_distance=limit)
+        assert got.distance.sharding.is_equivalent_to(spec, 1), got.distance.sharding
+        np.testing.assert_array_equal(np.asarray(got.prim), np.asarray(want.prim))
+        np.testing.assert_array_equal(np.asarray(got.distance), np.asarray(want.distance))
+    assert (np.asarray(near.prim) >= 0).all()
+    np.testing.assert_array_equal(np.asarray(jc.signed_distance(bvh, spts)),
+                                  np.asarray(jc.signed_distance(bvh, pts)))
     print("SHARDED_OK")
 """)
 

@@ -128,6 +128,12 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
         return jax.tree_util.tree_map(lambda x: x[:count], out)
     mesh, axis = split
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    if not isinstance(mesh, jax.sharding.AbstractMesh):
+        # Leaves the caller did not split (a broadcast max_distance, say) join the
+        # batch's sharding: shard_map takes every leaf split the same way.
+        P = jax.sharding.PartitionSpec
+        batch = jax.tree_util.tree_map(lambda x: _placed(x, jax.sharding.NamedSharding(
+            mesh, P(axis, *(None,) * (x.ndim - 1))), mesh), batch)
     fn = _sharded_query(impl, mesh, axis, tuple(sorted(static.items())), count)
     if isinstance(mesh, jax.sharding.AbstractMesh):  # traced batch: shard_map replicates
         return fn(accel, batch)
@@ -154,19 +160,26 @@ def _replicated(accel: Any, view: Any, mesh: Any) -> Any:
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
     def put(x):
-        if isinstance(x, jax.core.Tracer):  # inside a caller's jit: a sharding constraint
-            return jax.device_put(x, sharding)
-        if not isinstance(x, jax.Array) or x.sharding.is_equivalent_to(sharding, x.ndim):
-            return x
-        if _single_process(mesh):
-            return jax.device_put(x, sharding)
-        host = np.asarray(x)
-        return jax.make_array_from_callback(x.shape, sharding, lambda index: host[index])
+        return _placed(x, sharding, mesh)
 
     if is_traced(view):
         return jax.tree_util.tree_map(put, view)
     return _kept_while_alive(_REPLICAS, accel, (id(accel), mesh),
                              lambda: jax.tree_util.tree_map(put, view))
+
+
+def _placed(x: Any, sharding: Any, mesh: Any) -> Any:
+    """``x`` with ``sharding`` on ``mesh``: a sharding constraint on a tracer (inside a
+    caller's jit), a copy of a concrete array placed otherwise. Across processes each
+    process supplies its own copy's parts."""
+    if isinstance(x, jax.core.Tracer):
+        return jax.device_put(x, sharding)
+    if not isinstance(x, jax.Array) or x.sharding.is_equivalent_to(sharding, x.ndim):
+        return x
+    if _single_process(mesh):
+        return jax.device_put(x, sharding)
+    host = np.asarray(x)
+    return jax.make_array_from_callback(x.shape, sharding, lambda index: host[index])
 
 
 @functools.lru_cache(maxsize=64)
