@@ -38,7 +38,7 @@ from .._pytree import replace
 from ..geometry import TriangleTable, float_dtype
 from .base import BuildInfo
 
-__all__ = ["build_device", "tree_bounds"]
+__all__ = ["build_device", "morton30", "tree_bounds"]
 
 _MAX_LEAF = 16  # matches bvh.MAX_LEAF_SIZE: leaf codes are -1 - (start * 16 + count - 1)
 
@@ -62,15 +62,20 @@ def _triangle_boxes(coords):
     return lo, hi, finite
 
 
-def _morton(lo, hi, finite):
-    cent = 0.5 * (lo + hi)
-    cmin = jnp.where(finite[:, None], cent, jnp.inf).min(axis=0)
-    cmax = jnp.where(finite[:, None], cent, -jnp.inf).max(axis=0)
+def morton30(points, finite):
+    """``(N,)`` uint32 30-bit Morton codes of ``points`` ``(N, 3)`` in the box of the
+    ``finite`` ones (``(N,)`` bool); code 0 where not finite."""
+    cmin = jnp.where(finite[:, None], points, jnp.inf).min(axis=0)
+    cmax = jnp.where(finite[:, None], points, -jnp.inf).max(axis=0)
     extent = cmax - cmin
     scale = jnp.where(extent > 0, 1024.0 / jnp.where(extent > 0, extent, 1), 0.0)
-    q = jnp.where(finite[:, None], (cent - cmin) * scale, 0.0)
+    q = jnp.where(finite[:, None], (points - cmin) * scale, 0.0)
     q = jnp.clip(jnp.nan_to_num(q), 0, 1023).astype(jnp.uint32)
     return (_spread10(q[:, 0]) << 2) | (_spread10(q[:, 1]) << 1) | _spread10(q[:, 2])
+
+
+def _morton(lo, hi, finite):
+    return morton30(0.5 * (lo + hi), finite)
 
 
 def _karras(codes):

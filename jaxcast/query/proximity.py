@@ -25,6 +25,7 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass
+from ..accel.bvh_device import morton30
 from ..geometry import float_dtype, is_concrete
 from ..rays import as_points
 from .accumulators import NearestPointAccumulator
@@ -72,8 +73,13 @@ def _nearest_rows(accel, points, max_distance, pool_size):
     md = max_distance.astype(dtype)
     max_d2 = jnp.where(md >= 0, md * md, -1)  # a negative limit (traced) finds nothing
     table = jax.lax.stop_gradient(jnp.concatenate([points, max_d2[:, None]], axis=1))
-    return trace(accel.point_traversal(), table, NearestPointAccumulator(), None, pool_size,
-                 lanes_for=_point_lanes)
+    # Points are traced in Morton order: lanes filled one after another then hold
+    # nearby points, which walk the same nodes and triangles (fewer cache misses in
+    # the gathers). Each answer goes back to its point's row.
+    order = jnp.argsort(morton30(table[:, :3], jnp.all(jnp.isfinite(table[:, :3]), axis=1)))
+    d2, row = trace(accel.point_traversal(), table[order], NearestPointAccumulator(), None,
+                    pool_size, lanes_for=_point_lanes)
+    return jnp.zeros_like(d2).at[order].set(d2), jnp.zeros_like(row).at[order].set(row)
 
 
 def _evaluate(accel, points, row):
