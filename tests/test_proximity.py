@@ -65,6 +65,19 @@ def test_closest_point_matches_float64_reference(fandisk_tm, fandisk_bvh, fandis
     np.testing.assert_allclose(jc.distance(accel, points), result.distance)
 
 
+def test_batches_larger_than_the_pool_keep_each_answer_on_its_point(fandisk_tm, fandisk_bvh):
+    """Batches of more points than lanes are traced in Morton order and their answers
+    scattered back: every field equals the one-pool answer bit for bit, and the
+    float64 reference holds."""
+    points = _mixed_points(fandisk_tm, np.random.default_rng(3))
+    pooled = jc.closest_point(fandisk_bvh, points)
+    sorted_ = jc.closest_point(fandisk_bvh, points, pool_size=64)
+    for name in pooled._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(sorted_, name)),
+                                      np.asarray(getattr(pooled, name)), err_msg=name)
+    _check_against_reference(fandisk_tm, sorted_, points, 1e-6)
+
+
 def test_points_a_thousand_sizes_away(fandisk_tm, fandisk_bvh):
     rng = np.random.default_rng(1)
     lo, hi = fandisk_tm.bounds
@@ -215,7 +228,8 @@ def test_signed_distance_magnitude_and_open_meshes(fandisk_tm, fandisk_bvh):
     np.testing.assert_allclose(jc.signed_distance(square, p), [1, -1, np.sqrt(2.25), -np.sqrt(2.25)], rtol=1e-6)
 
 
-def test_vmap_and_sharded_points(fandisk_tm, fandisk_bvh):
+def test_vmap_over_batches_of_points(fandisk_tm, fandisk_bvh):
+    """Sharded points are checked on two devices in test_sharding.py."""
     points = _mixed_points(fandisk_tm, np.random.default_rng(8)).reshape(2, N // 2, 3)
     batched = jax.vmap(lambda p: jc.distance(fandisk_bvh, p))(jnp.asarray(points))
     np.testing.assert_array_equal(batched.reshape(-1), jc.distance(fandisk_bvh, points.reshape(-1, 3)))

@@ -73,12 +73,16 @@ def _nearest_rows(accel, points, max_distance, pool_size):
     md = max_distance.astype(dtype)
     max_d2 = jnp.where(md >= 0, md * md, -1)  # a negative limit (traced) finds nothing
     table = jax.lax.stop_gradient(jnp.concatenate([points, max_d2[:, None]], axis=1))
-    # Points are traced in Morton order: lanes filled one after another then hold
-    # nearby points, which walk the same nodes and triangles (fewer cache misses in
-    # the gathers). Each answer goes back to its point's row.
+    traversal = accel.point_traversal()
+    if table.shape[0] <= pool_size:  # done in one pool: not worth the sort's compile time
+        return trace(traversal, table, NearestPointAccumulator(), None, pool_size,
+                     lanes_for=_point_lanes)
+    # Points are traced in Morton order: neighbouring lanes then hold nearby points,
+    # which walk the same nodes and triangles (fewer cache misses in the gathers).
+    # Each answer goes back to its point's row.
     order = jnp.argsort(morton30(table[:, :3], jnp.all(jnp.isfinite(table[:, :3]), axis=1)))
-    d2, row = trace(accel.point_traversal(), table[order], NearestPointAccumulator(), None,
-                    pool_size, lanes_for=_point_lanes)
+    d2, row = trace(traversal, table[order], NearestPointAccumulator(), None, pool_size,
+                    lanes_for=_point_lanes)
     return jnp.zeros_like(d2).at[order].set(d2), jnp.zeros_like(row).at[order].set(row)
 
 
