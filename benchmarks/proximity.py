@@ -3,9 +3,10 @@ Open3D's RaycastingScene (Embree) and trimesh.proximity, in the same run.
 
 Two point sets of ``--points`` each: uniform in a box 1.4x the mesh's, and within 1%
 of the diagonal of the surface (surface samples moved by a normal offset of that
-scale: the SDF-learning case). Prints a Markdown table; accuracy columns compare each
-engine's distances with jaxcast's on the same points (the float64 check is in the
-tests).
+scale: the SDF-learning case). Prints a Markdown table; the ratio on a peer's row is
+jaxcast's best throughput (one device or ``--devices``, whichever is faster) over the
+peer's, and accuracy columns compare each engine's distances with jaxcast's on the
+same points (the float64 check is in the tests).
 
     python benchmarks/proximity.py [--points 200000] [--devices 2]
 """
@@ -54,7 +55,7 @@ def main() -> None:
                         o3d.core.Tensor(np.asarray(tm.faces, np.uint32)))
     print(f"# {machine()}; bunny {len(tm.faces)} triangles; BVH build {build:.2f} s; "
           f"{n} points per set; medians of {args.repeats}")
-    print("| points | engine | query | Mpoints/s | jaxcast / engine | max abs(distance - jaxcast's) / diagonal | sign disagreements |")
+    print("| points | engine | query | Mpoints/s | jaxcast's throughput / this engine's | max abs(distance - jaxcast's) / diagonal | sign disagreements |")
     print("| --- | --- | --- | ---: | ---: | ---: | ---: |")
     sharding = None
     if args.devices > 1:
@@ -73,6 +74,7 @@ def main() -> None:
         t_sd = median_time(lambda: jax.block_until_ready(jc.signed_distance(bvh, pts)), args.repeats)
         rows.append(["jaxcast BVH", "closest_point", n / t_cp / 1e6, None, 0.0, ""])
         rows.append(["jaxcast BVH", "signed_distance", n / t_sd / 1e6, None, 0.0, ""])
+        best_cp, best_sd = t_cp, t_sd  # the faster of one device and all of them
         if sharding is not None:
             sp = jax.device_put(pts, sharding)
             jax.block_until_ready(jc.closest_point(bvh, sp))
@@ -81,6 +83,7 @@ def main() -> None:
             t3 = median_time(lambda: jax.block_until_ready(jc.signed_distance(bvh, sp)), args.repeats)
             rows.append([f"jaxcast BVH, {args.devices} devices", "closest_point", n / t2 / 1e6, None, 0.0, ""])
             rows.append([f"jaxcast BVH, {args.devices} devices", "signed_distance", n / t3 / 1e6, None, 0.0, ""])
+            best_cp, best_sd = min(t_cp, t2), min(t_sd, t3)
         q = o3d.core.Tensor(pts)
         cp = scene.compute_closest_points(q)
         o3_pts = cp["points"].numpy()
@@ -88,16 +91,16 @@ def main() -> None:
         o3_sd = scene.compute_signed_distance(q).numpy()
         t_o3 = median_time(lambda: scene.compute_closest_points(q), args.repeats)
         t_o3s = median_time(lambda: scene.compute_signed_distance(q), args.repeats)
-        rows.append(["Open3D (Embree)", "compute_closest_points", n / t_o3 / 1e6, t_cp / t_o3,
+        rows.append(["Open3D (Embree)", "compute_closest_points", n / t_o3 / 1e6, best_cp / t_o3,
                      float(np.max(np.abs(o3_d - d_ours)) / diag), ""])
-        rows.append(["Open3D (Embree)", "compute_signed_distance", n / t_o3s / 1e6, t_sd / t_o3s,
+        rows.append(["Open3D (Embree)", "compute_signed_distance", n / t_o3s / 1e6, best_sd / t_o3s,
                      float(np.max(np.abs(np.abs(o3_sd) - d_ours)) / diag),
                      int(np.sum((o3_sd < 0) != (sd_ours < 0)))])
         m = args.trimesh_points
         t_tm = median_time(lambda: trimesh.proximity.closest_point(tm, pts[:m]), 1)
         _, tm_d, _ = trimesh.proximity.closest_point(tm, pts[:m])
         rows.append([f"trimesh.proximity ({m} of the points)", "closest_point", m / t_tm / 1e6,
-                     t_cp / n / (t_tm / m), float(np.max(np.abs(tm_d - d_ours[:m])) / diag), ""])
+                     best_cp / n / (t_tm / m), float(np.max(np.abs(tm_d - d_ours[:m])) / diag), ""])
         for engine, query, rate, ratio, err, signs in rows:
             ratio_s = "" if ratio is None else f"{1 / ratio:,.2f}x"
             print(f"| {label} | {engine} | {query} | {rate:.3g} | {ratio_s} | {err:.1e} | {signs} |")
