@@ -7,6 +7,8 @@ differ only through ``Scene.replace`` (same BVH, so compiled queries are reused)
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.extend
 import jax.numpy as jnp
@@ -301,9 +303,11 @@ def test_gradients_match_finite_differences():
                                             jc.Material(np.asarray(RED)), jc.Material(np.asarray(BLUE))])
         vertices = jnp.concatenate([jnp.asarray(m.vertices, jnp.float64) for m in meshes])
         weights = jnp.asarray(np.random.default_rng(0).uniform(size=(SIZE, SIZE, 3)))
-        params = dict(light=jnp.asarray([0.5, 5.0, 1.0]), intensity=jnp.asarray(30.0),
-                      albedo=jnp.asarray(RED), mirror=jnp.asarray(0.3), eye=cam.eye,
-                      vertices=vertices)
+        # Strongly typed float64 leaves: a weakly typed scalar would compile the loss
+        # again each time a difference step makes it strong.
+        f64 = functools.partial(jnp.asarray, dtype=jnp.float64)
+        params = dict(light=f64([0.5, 5.0, 1.0]), intensity=f64(30.0), albedo=f64(RED),
+                      mirror=f64(0.3), eye=f64(cam.eye), vertices=vertices)
 
         def loss(p):
             s = scene.refit(p["vertices"]).replace(
