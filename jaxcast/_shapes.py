@@ -6,12 +6,22 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["bucket", "pad_rows", "pad_rows_with_last"]
+__all__ = ["batch_bucket", "bucket", "pad_rows", "pad_rows_with_last"]
 
 
 def bucket(n: int, smallest: int = 1) -> int:
     """The smallest power of two ``>= max(n, smallest)``."""
     return 1 << (max(int(n), int(smallest), 1) - 1).bit_length()
+
+
+def batch_bucket(n: int) -> int:
+    """The batch size a concrete batch of ``n`` rays or points is padded to: 64 for up
+    to 64, else ``n`` rounded up to a sixteenth of the next power of two (at most 1/8
+    more work), so batches of similar sizes share one compiled program."""
+    if n <= 64:
+        return 64
+    step = (1 << (n - 1).bit_length()) // 16
+    return -(-n // step) * step
 
 
 def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:

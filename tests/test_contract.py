@@ -27,7 +27,7 @@ import trimesh
 import jaxcast as jc
 from conftest import ACCELERATORS
 from jaxcast.accel.base import Accelerator
-from jaxcast.query.sharding import batch_bucket
+from jaxcast._shapes import batch_bucket
 from jaxcast.testing import brute_force, hit_distances, random_rays, triangle_box_overlap
 
 N = 512  # rays (and points) per contract scene

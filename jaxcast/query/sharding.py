@@ -16,9 +16,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from .._shapes import pad_rows_with_last
+from .._shapes import batch_bucket, pad_rows_with_last
 
-__all__ = ["dispatch", "traversal_view", "is_traced", "batch_bucket"]
+__all__ = ["dispatch", "traversal_view", "is_traced"]
 
 
 def _batch_sharding(batch: Any):
@@ -91,16 +91,6 @@ def traversal_view(accel: Any) -> Any:
     return _kept_while_alive(_VIEWS, accel, id(accel), concrete_view)
 
 
-def batch_bucket(n: int) -> int:
-    """The batch size a concrete batch of ``n`` rays or points is padded to: 64 for up
-    to 64, else ``n`` rounded up to a sixteenth of the next power of two (at most 1/8
-    more work), so batches of similar sizes share one compiled program."""
-    if n <= 64:
-        return 64
-    step = (1 << (n - 1).bit_length()) // 16
-    return -(-n // step) * step
-
-
 def _edge_padded(batch: Any, size: int) -> Any:
     """``batch`` with its last row repeated up to ``size`` rows (every leaf)."""
     return jax.tree_util.tree_map(lambda x: pad_rows_with_last(x, size), batch)
@@ -113,9 +103,10 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
     Sharded batches run under ``shard_map``: each device traverses its own part with the
     accelerator replicated, and results come back sharded the same way. Anything else
     (one device, or values inside a caller's ``jit``) runs as one program. A concrete
-    batch on one device is padded to :func:`batch_bucket` rows by ``pad(batch, size)``
-    (its last row repeated, unless the query passes cheaper filler) and the results
-    cut back, so eager calls of nearby sizes do not each compile.
+    batch on one device is padded to :func:`jaxcast._shapes.batch_bucket` rows by
+    ``pad(batch, size)`` (its last row repeated, unless the query passes cheaper
+    filler) and the results cut back, so eager calls of nearby sizes do not each
+    compile.
     """
     original, accel = accel, traversal_view(accel)
     split = _batch_sharding(batch)
