@@ -122,9 +122,8 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
     if not isinstance(mesh, jax.sharding.AbstractMesh):
         # Leaves the caller did not split (a broadcast max_distance, say) join the
         # batch's sharding: shard_map takes every leaf split the same way.
-        P = jax.sharding.PartitionSpec
-        batch = jax.tree_util.tree_map(lambda x: _placed(x, jax.sharding.NamedSharding(
-            mesh, P(axis, *(None,) * (x.ndim - 1))), mesh), batch)
+        batch = jax.tree_util.tree_map(
+            lambda x: _placed(x, _split_rows(mesh, axis, x.ndim), mesh), batch)
     fn = _sharded_query(impl, mesh, axis, tuple(sorted(static.items())), count)
     if isinstance(mesh, jax.sharding.AbstractMesh):  # traced batch: shard_map replicates
         return fn(accel, batch)
@@ -149,14 +148,17 @@ def _replicated(accel: Any, view: Any, mesh: Any) -> Any:
     builds it from the same mesh).
     """
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-
-    def put(x):
-        return _placed(x, sharding, mesh)
-
+    put = functools.partial(_placed, sharding=sharding, mesh=mesh)
     if is_traced(view):
         return jax.tree_util.tree_map(put, view)
     return _kept_while_alive(_REPLICAS, accel, (id(accel), mesh),
                              lambda: jax.tree_util.tree_map(put, view))
+
+
+def _split_rows(mesh: Any, axis: Any, ndim: int) -> jax.sharding.NamedSharding:
+    """Rows (the leading axis) split over ``axis`` of ``mesh``, other axes whole."""
+    return jax.sharding.NamedSharding(
+        mesh, jax.sharding.PartitionSpec(axis, *(None,) * (ndim - 1)))
 
 
 def _placed(x: Any, sharding: Any, mesh: Any) -> Any:
@@ -218,8 +220,7 @@ def _sharded_query(impl, mesh, axis, static: tuple, count: int):
             # Traced rays whose parts are placed differently (say, sharded origins and
             # closed-over directions) are brought to the ray-axis sharding first.
             rays = jax.tree_util.tree_map(
-                lambda x: jax.sharding.reshard(x, jax.sharding.NamedSharding(
-                    mesh, P(axis, *(None,) * (x.ndim - 1)))), rays)
+                lambda x: jax.sharding.reshard(x, _split_rows(mesh, axis, x.ndim)), rays)
         return jax.shard_map(
             per_device, mesh=mesh,
             in_specs=(jax.tree_util.tree_map(lambda _: P(), accel),
