@@ -68,7 +68,6 @@ class Scene:
             d[window], axis=1)
         self.o, self.d = o, d
         self.tmin, self.tmax = tmin.astype(np.float32), tmax.astype(np.float32)
-        self.rays = jc.Rays(o, d, tmin=self.tmin, tmax=self.tmax)
         args = (v, f, o, d, self.tmin.astype(np.float64), self.tmax.astype(np.float64))
         self.ref = brute_force(*args)
         self.dist = hit_distances(*args)

@@ -80,7 +80,8 @@ def _nearest_rows(accel, points, max_distance, pool_size):
     # Points are traced in Morton order: neighbouring lanes then hold nearby points,
     # which walk the same nodes and triangles (fewer cache misses in the gathers).
     # Each answer goes back to its point's row.
-    order = jnp.argsort(morton30(table[:, :3], jnp.all(jnp.isfinite(table[:, :3]), axis=1)))
+    xyz = table[:, :3]
+    order = jnp.argsort(morton30(xyz, jnp.all(jnp.isfinite(xyz), axis=1)))
     d2, row = trace(traversal, table[order], NearestPointAccumulator(), None, pool_size,
                     lanes_for=_point_lanes)
     return jnp.zeros_like(d2).at[order].set(d2), jnp.zeros_like(row).at[order].set(row)
