@@ -350,23 +350,31 @@ def closest_point_on_triangle(p: PointLanes, coords: jax.Array, row: jax.Array):
     v = jnp.where(k == 0, 0, jnp.where(k == 1, t, 1 - t))
     feature = jnp.where(t <= 0, 4 + k, jnp.where(t >= 1, 4 + (k + 1) % 3, 1 + k))
 
-    # The face: the point's projection, where it falls inside a triangle of nonzero area.
-    # Barycentrics of the projection from the Gram system of the edges at v0.
+    # The face: the point's projection q, where it falls inside a triangle of nonzero
+    # area. Its barycentrics are the signed areas n . ((v_k - q) x e_k) / |n|^2 of the
+    # sub-triangles on the three edges, written (e_k x n) . (v_k - point) (the same,
+    # as q - point is along n): in-plane edge normals from the coordinates, vertices
+    # relative to the point, accurate however thin the triangle is. (Barycentrics from
+    # the Gram system of two edges square its condition number and decide slivers by
+    # rounding.)
     f = (-e2[0], -e2[1], -e2[2])  # v0 -> v2
     nx = e0[1] * f[2] - e0[2] * f[1]
     ny = e0[2] * f[0] - e0[0] * f[2]
     nz = e0[0] * f[1] - e0[1] * f[0]
     nn = nx * nx + ny * ny + nz * nz
-    g00, g01, g11 = dot(e0, e0), dot(e0, f), dot(f, f)
-    h0, h1 = -dot(a, e0), -dot(a, f)
     area = nn > 0
     inv = 1 / jnp.where(area, nn, 1)
-    fu = (g11 * h0 - g01 * h1) * inv
-    fv = (g00 * h1 - g01 * h0) * inv
     na = nx * a[0] + ny * a[1] + nz * a[2]
     s = na * inv
     fd = na * s  # (n . a)^2 / |n|^2
-    inside = area & (fu >= 0) & (fv >= 0) & (fu + fv <= 1) & (fd <= best_d)
+
+    def sub_area(vertex, e):  # (e x n) . vertex
+        return ((e[1] * nz - e[2] * ny) * vertex[0] + (e[2] * nx - e[0] * nz) * vertex[1]
+                + (e[0] * ny - e[1] * nx) * vertex[2])
+
+    w0, w1, w2 = sub_area(a, e0), sub_area(b, e1), sub_area(c, e2)  # weights of v2, v0, v1
+    fu, fv = w2 * inv, w0 * inv
+    inside = area & (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (fd <= best_d)
     d2 = jnp.where(inside, fd, best_d)
     u = jnp.where(inside, fu, u)
     v = jnp.where(inside, fv, v)
@@ -391,20 +399,16 @@ def closest_point_smooth(points: jax.Array, tri: jax.Array, feature: jax.Array):
     def dot(x, y):
         return jnp.sum(x * y, axis=-1)
 
-    # Face: r = n (n . a) / |n|^2.
+    # Face: r = n (n . a) / |n|^2; barycentrics as signed sub-triangle areas (see
+    # closest_point_on_triangle).
     n = jnp.cross(v1 - v0, v2 - v0)
     nn = dot(n, n)
     ok = nn > 0
-    s = dot(n, rel[0]) / jnp.where(ok, nn, 1)
+    inv = 1 / jnp.where(ok, nn, 1)
+    s = dot(n, rel[0]) * inv
     r_face = n * s[:, None]
-    w = rel[0] + (-r_face)  # v0 - q, in the plane
-    e0, f = v1 - v0, v2 - v0
-    g00, g01, g11 = dot(e0, e0), dot(e0, f), dot(f, f)
-    h0, h1 = -dot(w, e0), -dot(w, f)
-    den = g00 * g11 - g01 * g01
-    den = jnp.where(den > 0, den, 1)
-    fu = (g11 * h0 - g01 * h1) / den
-    fv = (g00 * h1 - g01 * h0) / den
+    fu = dot(jnp.cross(v0 - v2, n), rel[2]) * inv
+    fv = dot(jnp.cross(v1 - v0, n), rel[0]) * inv
     r, u, v = r_face, fu, fv
     for k in range(3):
         s0, e = rel[k], verts[(k + 1) % 3] - verts[k]

@@ -106,25 +106,30 @@ def test_offset_mesh_with_frame(fandisk_tm):
 
 
 def test_degenerate_triangles_give_their_true_nearest_point():
+    """Zero-area and near-zero-area triangles. Whether a point's projection falls inside
+    a sliver must not be decided by rounding: barycentrics from the Gram system of two
+    edges put points up to 1.25 units from these slivers onto their plane."""
     v = np.array([
         [0, 0, 0], [1, 0, 0], [0, 1, 0],          # a normal triangle
         [2, 0, 0], [3, 0, 0], [4, 0, 0],          # colinear
         [0, 2, 0], [0, 2, 0], [1, 3, 0],          # a repeated vertex
         [5, 5, 5], [5, 5, 5], [5, 5, 5],          # a point
         [0, 0, 3], [1e-4, 0, 3], [2, 1e-8, 3],    # a sliver
+        [0, 4, 4], [1, 4 + 1e-6, 4], [2, 4, 4],   # a needle: an angle of nearly 180 degrees
+        [4, 0, 2], [7, 1e-5, 2 + 1e-5], [5.5, 0, 2],  # a needle out of the axis planes
     ], np.float32)
-    faces = np.arange(15).reshape(5, 3)
+    faces = np.arange(21).reshape(7, 3)
     tm = trimesh.Trimesh(v, faces, process=False)
     mesh = jc.Mesh(v, faces)
     rng = np.random.default_rng(3)
     points = rng.uniform(-1, 6, (N, 3)).astype(np.float32)
-    points[:15] = v  # on every vertex
+    points[:21] = v  # on every vertex
     for accel in (jc.BVH.build(mesh), jc.BruteForce.build(mesh)):
         result = jc.closest_point(accel, points)
         for field in result:
             assert np.all(np.isfinite(np.asarray(field)))
         _check_against_reference(tm, result, points, 1e-6)
-        assert np.all(np.asarray(result.distance)[:15] == 0)
+        assert np.all(np.asarray(result.distance)[:21] == 0)
 
 
 def test_max_distance_empty_batch_and_jit_nan(fandisk_tm, fandisk_bvh):
