@@ -18,14 +18,35 @@ suite green.
 
 from __future__ import annotations
 
+import atexit
 import os
+import platform
+import shutil
+import tempfile
 
-# XLA's CPU compiler spends most of this suite's time; these two options halve it here
-# (legacy loop emitters, fewer LLVM passes) and leave every float operation the same.
-# Set JAXCAST_TEST_XLA_DEFAULTS=1 to run the suite with XLA's default options.
+# XLA's CPU compiler spends most of this suite's time, nearly all of it in LLVM's code
+# generation. For the tests only: legacy loop emitters, fewer LLVM passes and (on x86)
+# 128-bit SSE4.2 code instead of AVX2, which cut compile time by about 60% here while
+# queries run at about the same speed (benchmarks/README.md, "Test suite"). Set
+# JAXCAST_TEST_XLA_DEFAULTS=1 to run the suite with XLA's default options.
 TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+if platform.machine().lower() in ("x86_64", "amd64"):
+    TEST_XLA_FLAGS += " --xla_cpu_max_isa=SSE4_2"
 if not os.environ.get("JAXCAST_TEST_XLA_DEFAULTS"):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+# One compilation cache per test run, shared by the pytest-xdist workers (they inherit
+# the variable from the process that starts them), so a program two workers need is
+# compiled once. Removed when that process exits; never reused by a later run.
+if "JAXCAST_TEST_COMPILE_CACHE" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="jaxcast-test-compile-cache-")
+    os.environ["JAXCAST_TEST_COMPILE_CACHE"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+
+import jax  # noqa: E402  (after XLA_FLAGS: XLA reads them when JAX starts)
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAXCAST_TEST_COMPILE_CACHE"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 import numpy as np
 import pytest
