@@ -6,7 +6,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["batch_bucket", "bucket", "pad_rows", "pad_rows_with_last"]
+__all__ = ["SMALLEST_TABLE", "batch_bucket", "bucket", "table_bucket", "pad_rows",
+           "pad_rows_with_last"]
+
+#: The fewest rows a traversal view pads a table (triangles, nodes, cells) to, so every
+#: small mesh shares one compiled program per query (at most about 0.4 MB of padding).
+SMALLEST_TABLE = 8192
 
 
 def bucket(n: int, smallest: int = 1) -> int:
@@ -14,14 +19,25 @@ def bucket(n: int, smallest: int = 1) -> int:
     return 1 << (max(int(n), int(smallest), 1) - 1).bit_length()
 
 
+def _sixteenths(n: int, smallest: int) -> int:
+    """``max(n, smallest)`` rounded up to a sixteenth of the next power of two."""
+    n = max(int(n), smallest)
+    step = max((1 << (n - 1).bit_length()) // 16, 1)
+    return -(-n // step) * step
+
+
 def batch_bucket(n: int) -> int:
     """The batch size a concrete batch of ``n`` rays or points is padded to: 64 for up
     to 64, else ``n`` rounded up to a sixteenth of the next power of two (at most 1/8
     more work), so batches of similar sizes share one compiled program."""
-    if n <= 64:
-        return 64
-    step = (1 << (n - 1).bit_length()) // 16
-    return -(-n // step) * step
+    return _sixteenths(n, 64)
+
+
+def table_bucket(n: int) -> int:
+    """The rows a traversal view pads a table of ``n`` rows to: at least
+    :data:`SMALLEST_TABLE`, else rounded up to a sixteenth of the next power of two (at
+    most 1/8 more memory: for tables that can be large, such as a grid's cells)."""
+    return _sixteenths(n, SMALLEST_TABLE)
 
 
 def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:

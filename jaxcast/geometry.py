@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import pytree_dataclass
+from ._shapes import pad_rows
 
 __all__ = ["Mesh", "load", "TriangleTable", "float_dtype", "default_scene_path", "as_one_mesh",
            "face_normal", "unit_normal"]
@@ -278,6 +279,12 @@ class TriangleTable:
         (in range everywhere: one gather of the nine coordinates per row)."""
         c = self.coords.at[rows.astype(jnp.uint32)].get(mode="promise_in_bounds")
         return c[..., 0:3], c[..., 3:6], c[..., 6:9]
+
+    def padded(self, rows: int) -> "TriangleTable":
+        """The table with rows of zeros (``prim = -1``) appended up to ``rows``, for the
+        padded traversal views; differentiable (a concatenation)."""
+        return TriangleTable(coords=pad_rows(self.coords, rows, 0), prim=pad_rows(self.prim, rows, -1),
+                             geom_offsets=self.geom_offsets)
 
     def split_prim(self, prim: jax.Array) -> tuple[jax.Array, jax.Array]:
         """``(geom, local)`` of face indices ``prim`` into the concatenation: which mesh

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import kernels
-from .._shapes import bucket, pad_rows
+from .._shapes import SMALLEST_TABLE, bucket, pad_rows
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from . import bvh_host
@@ -499,16 +499,18 @@ class BVH(Accelerator):
         """The arrays traversal reads, padded to power-of-two sizes, without refit data.
 
         Queries compile once per array shape: padding the triangle table and the node
-        arrays to size buckets (and the stack to a multiple of 8) lets meshes of similar
-        size share one compiled program instead of compiling each. Padding rows are
-        never referenced. Differentiable (padding is a concatenation).
+        arrays to powers of two, at least :data:`jaxcast._shapes.SMALLEST_TABLE` rows
+        (and the stack to a multiple of 8), lets meshes of similar size share one
+        compiled program instead of compiling each. Padding rows are never referenced.
+        Differentiable (padding is a concatenation).
         """
-        def pad(x, fill):
-            return pad_rows(x, bucket(x.shape[0]), fill)
+        def rows(x):
+            return bucket(x.shape[0], SMALLEST_TABLE)
 
-        triangles = replace(self.triangles, coords=pad(self.triangles.coords, 0), prim=pad(self.triangles.prim, -1))
-        return replace(self, triangles=triangles, node_bounds=pad(self.node_bounds, jnp.nan),
-                       node_children=pad(self.node_children, 0), faces=None, leaf_rows=None,
+        return replace(self, triangles=self.triangles.padded(rows(self.triangles.coords)),
+                       node_bounds=pad_rows(self.node_bounds, rows(self.node_bounds), jnp.nan),
+                       node_children=pad_rows(self.node_children, rows(self.node_children), 0),
+                       faces=None, leaf_rows=None,
                        levels=(), num_vertices=0, stack_size=-(-self.stack_size // 8) * 8)
 
     @property

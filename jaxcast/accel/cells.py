@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._pytree import pytree_dataclass, replace, static_field
+from .._shapes import pad_rows, table_bucket
 from ..geometry import TriangleTable
 from .base import (Accelerator, BuildInfo, array_bytes, check_choice, check_refit_vertices,
                    gather_rows, test_triangles)
@@ -165,6 +166,18 @@ class CellListed(Accelerator):
         vertices = _check_within_margin(vertices, self.num_vertices, self.anchor, self.margin,
                                         type(self).__name__)
         return replace(self, triangles=self.triangles.refit(vertices, self.faces))
+
+    def padded_view(self, tables: dict, **changes: Any) -> "CellListed":
+        """The arrays traversal reads, without refit data: the triangle table and the
+        tables named in ``tables`` (``{name: fill}``) padded with ``fill`` to
+        :func:`jaxcast._shapes.table_bucket` rows, and the fields in ``changes``
+        replaced. Padding entries are never referenced. Differentiable (padding is a
+        concatenation)."""
+        for name, fill in tables.items():
+            x = getattr(self, name)
+            changes[name] = pad_rows(x, table_bucket(x.shape[0]), fill)
+        return replace(self, triangles=self.triangles.padded(table_bucket(self.triangles.size)),
+                       faces=None, anchor=None, num_vertices=0, **changes)
 
     def test_listed_triangle(self, listed: jax.Array, row: jax.Array, row_end: jax.Array,
                              lanes, acc, acc_state, kernel: str):

@@ -16,8 +16,13 @@ array                  shape, dtype        meaning
 ``triangles.coords``   (F, 9) float        triangles in input face order
 ``triangles.prim``     (F,) int32          input face index of each row (identity)
 ``lower``              (3,) float          grid box's low corner
+``upper``              (3,) float          grid box's high corner
 ``cell_size``          (3,) float          cell extent per axis
+``cells``              (3,) int32          cells per axis ``nx ny nz`` (the resolution)
 =====================  ==================  ==========================================
+
+Traversal reads the resolution from ``cells`` (an array), so the padded traversal view
+(:meth:`Grid.traversal_view`) of any grid of similar size shares one compiled program.
 
 Robustness. Triangles are listed in every cell they overlap after the cell was grown
 by ``margin`` on every side (a small fraction of a cell, and at least about 100
@@ -98,7 +103,8 @@ class Grid(CellListed):
     lower: jax.Array  # (3,)
     upper: jax.Array  # (3,)
     cell_size: jax.Array  # (3,)
-    resolution: tuple = static_field()  # (nx, ny, nz)
+    cells: jax.Array  # (3,) int32: the resolution, as traversal reads it
+    resolution: tuple = static_field()  # (nx, ny, nz); None in the traversal view
     cells_per_step: int = static_field()
 
     @classmethod
@@ -148,7 +154,8 @@ class Grid(CellListed):
             cell_offsets=jnp.asarray(offsets.astype(np.int32)),
             cell_tris=jnp.asarray(tri.astype(np.int32)),
             lower=jnp.asarray(lo, dtype), upper=jnp.asarray(hi, dtype),
-            cell_size=jnp.asarray(cell, dtype), margin=jnp.asarray(margin, dtype),
+            cell_size=jnp.asarray(cell, dtype), cells=jnp.asarray(shape, jnp.int32),
+            margin=jnp.asarray(margin, dtype),
             faces=jnp.asarray(faces.astype(np.int32)), anchor=jnp.asarray(mesh.vertices),
             resolution=shape, num_vertices=mesh.num_vertices,
             cells_per_step=int(cells_per_step), info=None,
@@ -172,12 +179,18 @@ class Grid(CellListed):
         return (f"Grid(triangles={self.triangles.size}, resolution={self.resolution}, "
                 f"references={self.cell_tris.shape[0]})")
 
+    def traversal_view(self) -> "Grid":
+        """The arrays traversal reads (see :meth:`CellListed.padded_view`), with the
+        resolution only in ``cells``, so grids of similar size share one compiled
+        program."""
+        return self.padded_view({"cell_offsets": 0, "cell_tris": 0}, resolution=None)
+
     # --- traversal -----------------------------------------------------------------
     def _axes(self, lanes: kernels.RayLanes):
         """Per axis: ``(origin, direction, 1/direction, lower, cell size, cells)``."""
-        return ((lanes.ox, lanes.dx, lanes.inv_x, self.lower[0], self.cell_size[0], self.resolution[0]),
-                (lanes.oy, lanes.dy, lanes.inv_y, self.lower[1], self.cell_size[1], self.resolution[1]),
-                (lanes.oz, lanes.dz, lanes.inv_z, self.lower[2], self.cell_size[2], self.resolution[2]))
+        return ((lanes.ox, lanes.dx, lanes.inv_x, self.lower[0], self.cell_size[0], self.cells[0]),
+                (lanes.oy, lanes.dy, lanes.inv_y, self.lower[1], self.cell_size[1], self.cells[1]),
+                (lanes.oz, lanes.dz, lanes.inv_z, self.lower[2], self.cell_size[2], self.cells[2]))
 
     @staticmethod
     def _next_crossing(i, o, d, inv, lower, size):
@@ -230,7 +243,7 @@ class Grid(CellListed):
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
 
-        nx, ny, nz = self.resolution
+        nx, ny, nz = self.cells[0], self.cells[1], self.cells[2]
         ix, iy, iz, tx, ty, tz = st["ix"], st["iy"], st["iz"], st["tx"], st["ty"], st["tz"]
         t_cell = st["t_cell"]
         # Every hit so far nearer than where the cursor cell starts is final.

@@ -230,6 +230,13 @@ class Octree(CellListed):
         return (f"Octree(triangles={self.triangles.size}, depth={s.get('depth')}, "
                 f"leaves={s.get('leaves')}, references={self.leaf_tris.shape[0]})")
 
+    def traversal_view(self) -> "Octree":
+        """The arrays traversal reads (see :meth:`CellListed.padded_view`), the stack
+        rounded up to a multiple of 8 entries, so octrees of similar size and depth
+        share one compiled program."""
+        return self.padded_view({"node_cube": 0, "node_children": NO_NODE, "leaf_offsets": 0,
+                                 "leaf_tris": 0}, stack_size=-(-self.stack_size // 8) * 8)
+
     # --- traversal -----------------------------------------------------------------
     def traversal_init(self, lanes: kernels.RayLanes) -> dict:
         p = lanes.ox.shape
