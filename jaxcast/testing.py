@@ -326,45 +326,71 @@ def closest_point_triangles(p, a, b, c):
     return q
 
 
-def closest_point(vertices, faces, points, chunk=64):
-    """Closest point on the mesh to every point, float64 brute force.
+def _candidate_pairs(a, b, c, pts):
+    """``(point, face)`` index pairs that hold every face nearest to each point: all
+    pairs, or, with SciPy, the faces whose bounding sphere reaches within the distance
+    to the nearest vertex (an upper bound of the answer). Exact: only faces that cannot
+    be nearest are left out."""
+    n, m = pts.shape[0], a.shape[0]
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:
+        cKDTree = None
+    if cKDTree is None or m < 256:
+        return np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
+    corners = np.concatenate([a, b, c])
+    upper = cKDTree(corners).query(pts)[0]
+    center = (a + b + c) / 3
+    radius = np.sqrt(max(((x - center) ** 2).sum(axis=1).max() for x in (a, b, c)))
+    slack = 1e-9 * (1 + np.abs(corners).max() + np.abs(pts).max())
+    lists = cKDTree(center).query_ball_point(pts, upper + radius + slack)
+    sizes = np.fromiter((len(x) for x in lists), np.int64, n)
+    faces = np.concatenate([np.sort(np.asarray(x, np.int64)) for x in lists]) if n else np.zeros(0, np.int64)
+    return np.repeat(np.arange(n), sizes), faces
+
+
+def closest_point(vertices, faces, points, chunk=1 << 16):
+    """Closest point on the mesh to every point, float64, exact (brute force over the
+    faces that can be nearest, see :func:`_candidate_pairs`).
 
     Returns ``(point (N, 3), distance (N,), face (N,))``: of faces at equal distance,
     the lowest index."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
-    pts = np.asarray(points, np.float64)
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     n = pts.shape[0]
-    best_q = np.zeros((n, 3))
-    best_d = np.full(n, np.inf)
-    best_f = np.full(n, -1, np.int64)
-    for s in range(0, n, chunk):
-        p = pts[s:s + chunk, None, :]
-        q = closest_point_triangles(p, a[None], b[None], c[None])
-        d = np.linalg.norm(q - p, axis=-1)
-        k = np.argmin(d, axis=1)
-        rows = np.arange(k.size)
-        best_q[s:s + chunk] = q[rows, k]
-        best_d[s:s + chunk] = d[rows, k]
-        best_f[s:s + chunk] = k
-    return best_q, best_d, best_f
+    pi, fi = _candidate_pairs(a, b, c, pts)
+    q = np.empty((pi.size, 3))
+    for s in range(0, pi.size, chunk):
+        part = slice(s, s + chunk)
+        q[part] = closest_point_triangles(pts[pi[part]], a[fi[part]], b[fi[part]], c[fi[part]])
+    d = np.linalg.norm(q - pts[pi], axis=-1)
+    # Per point, the nearest pair; of equal distances the lowest face (pairs are sorted
+    # by point, then face).
+    order = np.lexsort((fi, d, pi))
+    first = order[np.searchsorted(pi[order], np.arange(n))]
+    return q[first], d[first], fi[first]
 
 
-def winding_number(vertices, faces, points, chunk=256):
+def winding_number(vertices, faces, points, chunk=64):
     """Generalized winding number of the mesh at each point (van Oosterom and
     Strackee's solid angle), float64: 1 inside a closed, outward-oriented mesh, 0
     outside."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
     pts = np.asarray(points, np.float64)
+    corners = [[v[f[:, k], axis] for axis in range(3)] for k in range(3)]  # 3 x 3 x (F,)
     out = np.zeros(pts.shape[0])
     for s in range(0, pts.shape[0], chunk):
-        p = pts[s:s + chunk, None, :]
-        a, b, c = v[f[:, 0]][None] - p, v[f[:, 1]][None] - p, v[f[:, 2]][None] - p
-        la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-        det = np.einsum("...k,...k->...", a, np.cross(b, c))
-        dot = lambda x, y: np.einsum("...k,...k->...", x, y)  # noqa: E731
-        den = la * lb * lc + dot(a, b) * lc + dot(b, c) * la + dot(c, a) * lb
+        p = pts[s:s + chunk, :, None]  # (n, 3, 1)
+        (ax, ay, az), (bx, by, bz), (cx, cy, cz) = ([x[None] - p[:, axis] for axis, x in enumerate(k)]
+                                                    for k in corners)
+        la = np.sqrt(ax * ax + ay * ay + az * az)
+        lb = np.sqrt(bx * bx + by * by + bz * bz)
+        lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+        det = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+        den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc
+               + (bx * cx + by * cy + bz * cz) * la + (cx * ax + cy * ay + cz * az) * lb)
         out[s:s + chunk] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
     return out
