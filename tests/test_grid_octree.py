@@ -50,7 +50,7 @@ def small():
     cell, one leaf) and for the deepest trees."""
     tm = trimesh.creation.icosphere(subdivisions=2)
     mesh = jc.Mesh(np.asarray(tm.vertices, np.float32), tm.faces)
-    return mesh, random_rays(np.random.default_rng(9), *mesh.bounds(), N_SMALL * 4)
+    return mesh, random_rays(np.random.default_rng(9), *mesh.bounds(), N_RAYS)
 
 
 # --- agreement ---------------------------------------------------------------------------

@@ -104,11 +104,13 @@ def test_leaf_sizes_give_the_same_hits(soup, soup_rays, leaf_size):
 def test_matches_trimesh_ray_engine(fandisk_tm, fandisk_bvh, fandisk_rays, fandisk_reference):
     o, d = fandisk_rays
     _, ambiguous = fandisk_reference
+    some = slice(0, 256)  # trimesh's NumPy engine takes 9 s for all of them
     engine = trimesh.ray.ray_triangle.RayMeshIntersector(fandisk_tm)
-    first = engine.intersects_first(o, d)
+    first = engine.intersects_first(o[some], d[some])
     hits = jc.closest_hit(fandisk_bvh, jc.Rays(o, d))
-    prim = np.asarray(hits.prim)
-    clear = ~ambiguous
+    prim = np.asarray(hits.prim)[some]
+    clear = ~ambiguous[some]
+    assert (first[clear] >= 0).sum() > 50
     np.testing.assert_array_equal(prim[clear] >= 0, first[clear] >= 0)
     hit = clear & (first >= 0)
     np.testing.assert_array_equal(prim[hit], first[hit])
