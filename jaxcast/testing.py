@@ -342,10 +342,10 @@ def _candidate_pairs(a, b, c, pts):
     upper = cKDTree(corners).query(pts)[0]
     center = (a + b + c) / 3
     radius = np.sqrt(max(((x - center) ** 2).sum(axis=1).max() for x in (a, b, c)))
-    slack = 1e-9 * (1 + np.abs(corners).max() + np.abs(pts).max())
-    lists = cKDTree(center).query_ball_point(pts, upper + radius + slack)
+    slack = 1e-9 * (1 + np.abs(corners).max() + np.abs(pts).max(initial=0))
+    lists = cKDTree(center).query_ball_point(pts, upper + radius + slack, return_sorted=True)
     sizes = np.fromiter((len(x) for x in lists), np.int64, n)
-    faces = np.concatenate([np.sort(np.asarray(x, np.int64)) for x in lists]) if n else np.zeros(0, np.int64)
+    faces = np.fromiter((i for x in lists for i in x), np.int64, int(sizes.sum()))
     return np.repeat(np.arange(n), sizes), faces
 
 

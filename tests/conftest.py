@@ -2,8 +2,9 @@
 
 Compiles are the slow part of this suite on small machines (see ``TEST_XLA_FLAGS``),
 so meshes, accelerators and ray batches are built once per session and tests reuse the
-same shapes (a jitted query compiles once per accelerator layout and ray count). Every test module takes its meshes,
-rays and references from here and from :mod:`jaxcast.testing`; none defines its own.
+same shapes (a jitted query compiles once per accelerator layout and ray count). Every
+test module takes its meshes, rays and references from here and from
+:mod:`jaxcast.testing`; none defines its own.
 
 **Adding an accelerator** to the contract suite (``test_contract.py``) is one line in
 :data:`ACCELERATORS`: a name and a builder from a :class:`jaxcast.Mesh`. The contract
