@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["SMALLEST_TABLE", "batch_bucket", "bucket", "table_bucket",
+__all__ = ["SMALLEST_TABLE", "batch_bucket", "bucket", "table_bucket", "stack_bucket",
            "pad_rows", "pad_rows_with_last"]
 
 #: The fewest rows a traversal view pads a table (triangles, nodes, cells) to, so every
@@ -38,6 +38,13 @@ def table_bucket(n: int) -> int:
     :data:`SMALLEST_TABLE`, else rounded up to a sixteenth of the next power of two (at
     most 1/8 more memory: for tables that can be large, such as a grid's cells)."""
     return _sixteenths(n, SMALLEST_TABLE)
+
+
+def stack_bucket(n: int) -> int:
+    """The stack entries a traversal view gives each lane for trees that need ``n``: a
+    power of two, at least 32, so trees of similar depth share one compiled program (the
+    stack is updated in place; its size costs memory, not time)."""
+    return bucket(n, 32)
 
 
 def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:

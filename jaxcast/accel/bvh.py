@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import kernels
-from .._shapes import SMALLEST_TABLE, bucket, pad_rows
+from .._shapes import SMALLEST_TABLE, bucket, pad_rows, stack_bucket
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from . import bvh_host
@@ -500,7 +500,7 @@ class BVH(Accelerator):
 
         Queries compile once per array shape: padding the triangle table and the node
         arrays to powers of two, at least :data:`jaxcast._shapes.SMALLEST_TABLE` rows
-        (and the stack to a multiple of 8), lets meshes of similar size share one
+        (and the stack by :func:`jaxcast._shapes.stack_bucket`), lets meshes of similar size share one
         compiled program instead of compiling each. Padding rows are never referenced.
         Differentiable (padding is a concatenation).
         """
@@ -511,7 +511,7 @@ class BVH(Accelerator):
                        node_bounds=pad_rows(self.node_bounds, rows(self.node_bounds), jnp.nan),
                        node_children=pad_rows(self.node_children, rows(self.node_children), 0),
                        faces=None, leaf_rows=None,
-                       levels=(), num_vertices=0, stack_size=-(-self.stack_size // 8) * 8)
+                       levels=(), num_vertices=0, stack_size=stack_bucket(self.stack_size))
 
     @property
     def nbytes(self) -> int:

@@ -41,6 +41,7 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
+from .._shapes import stack_bucket
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows
 from .stack import NO_NODE, read_slot
@@ -232,10 +233,10 @@ class Octree(CellListed):
 
     def traversal_view(self) -> "Octree":
         """The arrays traversal reads (see :meth:`CellListed.padded_view`), the stack
-        rounded up to a multiple of 8 entries, so octrees of similar size and depth
-        share one compiled program."""
+        sized by :func:`jaxcast._shapes.stack_bucket`, so octrees of similar size and
+        depth share one compiled program."""
         return self.padded_view({"node_cube": 0, "node_children": NO_NODE, "leaf_offsets": 0,
-                                 "leaf_tris": 0}, stack_size=-(-self.stack_size // 8) * 8)
+                                 "leaf_tris": 0}, stack_size=stack_bucket(self.stack_size))
 
     # --- traversal -----------------------------------------------------------------
     def traversal_init(self, lanes: kernels.RayLanes) -> dict:
