@@ -500,9 +500,9 @@ class BVH(Accelerator):
 
         Queries compile once per array shape: padding the triangle table and the node
         arrays to powers of two, at least :data:`jaxcast._shapes.SMALLEST_TABLE` rows
-        (and the stack by :func:`jaxcast._shapes.stack_bucket`), lets meshes of similar size share one
-        compiled program instead of compiling each. Padding rows are never referenced.
-        Differentiable (padding is a concatenation).
+        (and the stack by :func:`jaxcast._shapes.stack_bucket`), lets meshes of similar
+        size share one compiled program instead of compiling each. Padding rows are
+        never referenced. Differentiable (padding is a concatenation).
         """
         def rows(x):
             return bucket(x.shape[0], SMALLEST_TABLE)
