@@ -18,6 +18,7 @@ array                  shape, dtype        meaning
                                            ``NO_NODE`` (int32 max) absent
 ``leaf_offsets``       (L+1,) int32        CSR offsets into ``leaf_tris``
 ``leaf_tris``          (R,) int32          triangle rows, leaf after leaf
+``root_code``          () int32            ``0`` (node 0), or ``-1`` (the root is leaf 0)
 ``triangles``          (F, 9), (F,)        triangles in input face order
 =====================  ==================  ==========================================
 
@@ -155,7 +156,7 @@ class Octree(CellListed):
     leaf_offsets: jax.Array  # (L+1,) int32
     leaf_tris: jax.Array  # (R,) int32
     root_box: jax.Array  # (2, 3): the mesh's box
-    root_code: int = static_field()
+    root_code: jax.Array  # (): data, not static, so octrees of any depth share programs
     stack_size: int = static_field()
 
     @classmethod
@@ -204,7 +205,7 @@ class Octree(CellListed):
             leaf_tris=jnp.asarray(tris.astype(np.int32)),
             root_box=jnp.asarray(root_box, dtype), margin=jnp.asarray(margin, dtype),
             faces=jnp.asarray(faces.astype(np.int32)), anchor=jnp.asarray(mesh.vertices),
-            root_code=int(root_code),
+            root_code=jnp.asarray(root_code, jnp.int32),
             # Each internal level replaces one entry by at most eight.
             stack_size=7 * max(int(depth), 1) + 1,
             num_vertices=mesh.num_vertices, info=None,
@@ -258,7 +259,7 @@ class Octree(CellListed):
         b = self.root_box
         hit, _ = kernels.ray_box(lanes, b[0], b[1], b[2], b[3], b[4], b[5], lanes.tmax)
         zero = jnp.zeros(lanes.ox.shape, jnp.int32)
-        return dict(node=jnp.where(hit, jnp.int32(self.root_code), NO_NODE), sp=zero, row=zero,
+        return dict(node=jnp.where(hit, self.root_code, NO_NODE), sp=zero, row=zero,
                     row_end=zero)
 
     def _octant_entries(self, node: jax.Array, lanes: kernels.RayLanes, limit: jax.Array):
