@@ -30,7 +30,8 @@ from jaxcast.accel.base import Accelerator
 from jaxcast._shapes import batch_bucket
 from jaxcast.testing import brute_force, hit_distances, random_rays, triangle_box_overlap
 
-N = 512  # rays (and points) per contract scene
+N = 512  # rays per contract scene
+N_POINTS = 256  # contains points (three rays of up to 32 crossings each: the costly query)
 # Queries run on slices of CHUNK rays: a batch of one pads to the same bucket
 # (batch_bucket), so each accelerator and query compiles one program for all checks.
 CHUNK = batch_bucket(1)
@@ -91,7 +92,7 @@ class Scene:
             self.points, self.inside = _points_and_parity(v, f, rng, lo, hi)
 
 
-def _points_and_parity(v, f, rng, lo, hi, n=N):
+def _points_and_parity(v, f, rng, lo, hi, n=N_POINTS):
     """Points in and around a closed mesh and float64 parity along three directions,
     kept where all three agree and no crossing is near an edge or the point."""
     pts = rng.uniform(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), size=(2 * n, 3))
@@ -151,9 +152,9 @@ def _assert_some_hit_some_missed(hit):
     assert hit.any() and not hit.all(), f"{hit.sum()} of {hit.size} rays hit: nothing compared"
 
 
-def _chunked(call, sel):
-    """``call(rows)`` on slices of :data:`CHUNK` of the rows ``sel``, concatenated."""
-    rows = np.arange(N)[sel]
+def _chunked(call, sel, n=N):
+    """``call(rows)`` on slices of :data:`CHUNK` of the rows ``sel`` of ``n``, concatenated."""
+    rows = np.arange(n)[sel]
     parts = [call(rows[i:i + CHUNK]) for i in range(0, rows.size, CHUNK)]
     return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *parts)
 
@@ -220,7 +221,7 @@ def check_count_hits(accel, scene, sel):
 def check_contains(accel, scene, sel):
     if not scene.closed:
         return None  # inside is defined for closed meshes only
-    got = _chunked(lambda rows: jc.contains(accel, scene.points[rows]), sel)
+    got = _chunked(lambda rows: jc.contains(accel, scene.points[rows]), sel, N_POINTS)
     want = scene.inside[sel]
     _assert_some_hit_some_missed(want)
     np.testing.assert_array_equal(got, want)
@@ -273,16 +274,17 @@ def test_query_agrees_with_float64_reference(accel_name, query, scene_name):
 @pytest.mark.parametrize("accel_name", ACCEL_NAMES)
 def test_one_ray_batch_equals_the_same_ray_in_a_batch(accel_name, query):
     """Padding, lane refill and a batch of one must not change an answer: a hit and a
-    miss, each alone, give what they give in the full batch (and the reference's)."""
+    miss, each alone, give what they give in a full batch (checked against the
+    reference: the scene's first chunks, up to the picked rays)."""
     scene = _scene(SCENE)
     accel = _accel(accel_name, SCENE)
-    full = QUERIES[query](accel, scene, slice(None))
-    clear = scene.clear if query != "contains" else np.ones(N, bool)
+    clear = scene.clear if query != "contains" else np.ones(N_POINTS, bool)
     if query == "contains":
         picks = [int(np.flatnonzero(scene.inside)[0]), int(np.flatnonzero(~scene.inside)[0])]
     else:
         picks = [int(np.flatnonzero(clear & (scene.ref[1] >= 0))[0]),
                  int(np.flatnonzero(clear & (scene.ref[1] < 0))[0])]
+    full = QUERIES[query](accel, scene, slice(0, -(-(max(picks) + 1) // CHUNK) * CHUNK))
     for i in picks:
         sel = slice(i, i + 1)
         if query == "contains":
@@ -482,7 +484,7 @@ def check_octree_structure(octree, v, f):
     leaf_size = np.full(n_leaves, np.nan)
     absent_lo, absent_size = np.zeros((0, 3)), np.zeros(0)
     octants = np.array([[(j >> a) & 1 for a in range(3)] for j in range(8)])
-    if octree.root_code < 0:  # the root is the only leaf
+    if int(octree.root_code) < 0:  # the root is the only leaf
         assert n_leaves == 1
         root = np.asarray(octree.root_box, np.float64)
         leaf_lo[0], leaf_size[0] = root[:3] + margin, (root[3:] - root[:3] - 2 * margin).max()
