@@ -25,12 +25,14 @@ import platform
 import shutil
 import tempfile
 
-# XLA's CPU compiler spends most of this suite's time, nearly all of it in LLVM's code
-# generation. For the tests only: legacy loop emitters, fewer LLVM passes and (on x86)
-# 128-bit SSE4.2 code instead of AVX2, which cut compile time by about 60% here while
-# queries run at about the same speed (benchmarks/README.md, "The test suite's XLA options"). Set
-# JAXCAST_TEST_XLA_DEFAULTS=1 to run the suite with XLA's default options.
-TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+# XLA's CPU compiler spends most of this suite's time, nearly all of it in LLVM. For the
+# tests only: legacy loop emitters, LLVM without optimization (XLA's own HLO passes all
+# still run) and (on x86) 128-bit SSE4.2 code instead of AVX2. The suite's programs are
+# many, small and brief, so compiling faster gains more than running slower costs
+# (measured in benchmarks/README.md, "The test suite's XLA options"). Set
+# JAXCAST_TEST_XLA_DEFAULTS=1 to run the suite with XLA's defaults.
+TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+                  " --xla_backend_optimization_level=0")
 if platform.machine().lower() in ("x86_64", "amd64"):
     TEST_XLA_FLAGS += " --xla_cpu_max_isa=SSE4_2"
 if not os.environ.get("JAXCAST_TEST_XLA_DEFAULTS"):
