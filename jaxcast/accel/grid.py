@@ -103,8 +103,7 @@ class Grid(CellListed):
     lower: jax.Array  # (3,)
     upper: jax.Array  # (3,)
     cell_size: jax.Array  # (3,)
-    cells: jax.Array  # (3,) int32: the resolution, as traversal reads it
-    resolution: tuple = static_field()  # (nx, ny, nz); None in the traversal view
+    cells: jax.Array  # (3,) int32: the resolution (data: grids of any shape share programs)
     cells_per_step: int = static_field()
 
     @classmethod
@@ -157,7 +156,7 @@ class Grid(CellListed):
             cell_size=jnp.asarray(cell, dtype), cells=jnp.asarray(shape, jnp.int32),
             margin=jnp.asarray(margin, dtype),
             faces=jnp.asarray(faces.astype(np.int32)), anchor=jnp.asarray(mesh.vertices),
-            resolution=shape, num_vertices=mesh.num_vertices,
+            num_vertices=mesh.num_vertices,
             cells_per_step=int(cells_per_step), info=None,
         )
         jax.block_until_ready(obj.cell_tris)
@@ -175,15 +174,22 @@ class Grid(CellListed):
         ))
         return replace(obj, info=info)
 
+    @property
+    def resolution(self) -> tuple | None:
+        """``(nx, ny, nz)``, the cells per axis, read from :attr:`cells` (``None`` while
+        ``cells`` is traced)."""
+        if isinstance(self.cells, jax.core.Tracer):
+            return None
+        return tuple(int(n) for n in np.asarray(self.cells))
+
     def __repr__(self) -> str:
         return (f"Grid(triangles={self.triangles.size}, resolution={self.resolution}, "
                 f"references={self.cell_tris.shape[0]})")
 
     def traversal_view(self) -> "Grid":
-        """The arrays traversal reads (see :meth:`CellListed.padded_view`), with the
-        resolution only in ``cells``, so grids of similar size share one compiled
-        program."""
-        return self.padded_view({"cell_offsets": 0, "cell_tris": 0}, resolution=None)
+        """The arrays traversal reads (see :meth:`CellListed.padded_view`), so grids of
+        similar size share one compiled program."""
+        return self.padded_view({"cell_offsets": 0, "cell_tris": 0})
 
     # --- traversal -----------------------------------------------------------------
     def _axes(self, lanes: kernels.RayLanes):
