@@ -17,6 +17,7 @@ def _vertex_and_edge_targets(tm: trimesh.Trimesh, n: int, rng) -> np.ndarray:
     return np.concatenate([verts, mids])
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("mesh_name", ["icosphere", "fandisk"])
 def test_rays_through_vertices_and_edges_do_not_leak_out_of_closed_meshes(mesh_name, fandisk_tm):
     """From inside a closed mesh, every ray must hit it, also when it is aimed exactly
@@ -99,6 +100,7 @@ def test_ray_in_the_plane_of_a_triangle_misses_without_nan():
         assert not np.isnan(np.asarray(hits.u)).any() and not np.isnan(np.asarray(hits.v)).any()
 
 
+@pytest.mark.xla_numerics
 def test_degenerate_triangles_are_never_hit_and_do_not_poison_neighbours():
     """Zero-area triangles (collinear or repeated vertices) have no interior: never a
     hit, and no NaN in the tree that would cull their real neighbours."""
@@ -137,6 +139,7 @@ def test_tmin_tmax_select_layers():
                                   [True, True, True, False, False])
 
 
+@pytest.mark.xla_numerics
 def test_grazing_rays_along_a_closed_mesh_agree_with_float64():
     """Rays nearly tangent to a sphere: hit/miss decided by tiny margins. Where the
     float64 answer is not ambiguous, float32 traversal must agree."""
@@ -217,6 +220,7 @@ def icosphere():
     return tm, jc.BVH.build(jc.Mesh.from_trimesh(tm))
 
 
+@pytest.mark.xla_numerics
 @_PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), at_vertex=st.booleans())
 def test_rays_through_vertices_and_edges_count_each_crossing_once(icosphere, seed, at_vertex):
@@ -243,6 +247,7 @@ def test_rays_through_vertices_and_edges_count_each_crossing_once(icosphere, see
     assert np.all(count[center_dist < 0.9] == 2)
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("length", [2.0, 200.0])
 def test_needle_and_sliver_triangles_close_a_surface_without_leaks(length):
     """Needles and slivers make Moller-Trumbore's u, v ill-conditioned; the watertight

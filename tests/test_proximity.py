@@ -105,6 +105,7 @@ def test_offset_mesh_with_frame(fandisk_tm):
     assert np.max(np.abs(np.linalg.norm(q_world - points_world, axis=1) - d_ref)) <= 1e-5 * _diag(fandisk_tm)
 
 
+@pytest.mark.xla_numerics
 def test_degenerate_triangles_give_their_true_nearest_point():
     """Zero-area and near-zero-area triangles. Whether a point's projection falls inside
     a sliver must not be decided by rounding: barycentrics from the Gram system of two
