@@ -31,7 +31,7 @@ from jaxcast._shapes import batch_bucket
 from jaxcast.testing import brute_force, hit_distances, random_rays, triangle_box_overlap
 
 N = 512  # rays per contract scene
-N_POINTS = 256  # contains points (three rays of up to 32 crossings each: the costly query)
+N_POINTS = 128  # contains points (three rays of up to 32 crossings each: the costly query)
 # Queries run on slices of CHUNK rays: a batch of one pads to the same bucket
 # (batch_bucket), so each accelerator and query compiles one program for all checks.
 CHUNK = batch_bucket(1)

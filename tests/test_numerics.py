@@ -139,7 +139,6 @@ def test_tmin_tmax_select_layers():
                                   [True, True, True, False, False])
 
 
-@pytest.mark.xla_numerics
 def test_grazing_rays_along_a_closed_mesh_agree_with_float64():
     """Rays nearly tangent to a sphere: hit/miss decided by tiny margins. Where the
     float64 answer is not ambiguous, float32 traversal must agree."""
@@ -220,7 +219,6 @@ def icosphere():
     return tm, jc.BVH.build(jc.Mesh.from_trimesh(tm))
 
 
-@pytest.mark.xla_numerics
 @_PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), at_vertex=st.booleans())
 def test_rays_through_vertices_and_edges_count_each_crossing_once(icosphere, seed, at_vertex):

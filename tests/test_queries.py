@@ -60,9 +60,10 @@ def test_bvh_closest_hit_matches_float64_brute_force(fandisk, fandisk_bvh, fandi
 
 
 def test_bvh_equals_package_brute_force(fandisk_bvh, fandisk_brute, fandisk_rays):
-    rays = jc.Rays(*fandisk_rays)
+    rays = jc.Rays(*(x[:256] for x in fandisk_rays))  # brute force is slow at fandisk's size
     a = jc.closest_hit(fandisk_bvh, rays)
     b = jc.closest_hit(fandisk_brute, rays)
+    assert 50 < (np.asarray(a.prim) >= 0).sum() < 256
     # Same kernel, same float32 arithmetic: identical answers, bit for bit in t.
     np.testing.assert_array_equal(np.asarray(a.prim), np.asarray(b.prim))
     np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
