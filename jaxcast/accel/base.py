@@ -4,15 +4,16 @@ An accelerator is a pytree of fixed-size arrays built on the host. It subclasses
 :class:`Accelerator` and is a :func:`~jaxcast._pytree.pytree_dataclass`; the queries in
 :mod:`jaxcast.query` drive its traversal through the ``traversal_*`` methods, each over
 a batch of lanes (one ray per lane), and never need to know which structure they run
-on. What differs between queries is the accumulator (:class:`Accumulator`): what a
-lane keeps, and how far it still needs to look.
+on. What differs between queries is the accumulator
+(:class:`jaxcast.query.accumulators.Accumulator`): what a lane keeps, and how far it
+still needs to look.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -20,12 +21,16 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace
-from ..geometry import Mesh, TriangleTable, as_one_mesh
+from .._checks import check_choice, check_int
+from ..geometry import Mesh, TriangleTable, as_one_mesh, is_concrete, welded_ids
 
-__all__ = ["Accelerator", "is_accelerator", "Accumulator", "BuildInfo", "test_triangles",
+if TYPE_CHECKING:  # the protocol lives with the queries, which import this module
+    from ..query.accumulators import Accumulator
+
+__all__ = ["Accelerator", "is_accelerator", "BuildInfo", "test_triangles",
            "triangle_distance", "gather_rows", "select_lanes", "array_bytes", "check_int",
            "check_choice", "check_build_mesh", "check_refit_vertices", "accepts_meshes",
-           "PointTraversal", "point_triangle_distance2", "POINT_ACCELERATORS"]
+           "PointTraversal", "point_triangle_distance2", "REQUIRED_METHODS"]
 
 
 def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
@@ -38,45 +43,67 @@ def select_lanes(mask: jax.Array, new: Any, old: Any) -> Any:
     return jax.tree_util.tree_map(pick, new, old)
 
 
-class Accumulator(Protocol):
-    """What a query keeps per lane while traversal offers it hits."""
-
-    def init(self, lanes: kernels.RayLanes) -> Any: ...
-
-    def limit(self, state: Any, lanes: kernels.RayLanes) -> jax.Array:
-        """``(P,)`` farthest ``t`` still of interest (prunes boxes and triangles)."""
-
-    def update(self, state: Any, hit: jax.Array, t: jax.Array, row: jax.Array) -> Any:
-        """Offer hits at distance ``t`` on triangle-table rows ``row`` where ``hit``."""
-
-    def done(self, state: Any) -> jax.Array:
-        """``(P,)`` lanes whose answer is final (any-hit found something)."""
-
-
 class Accelerator:
-    """Base class of every acceleration structure.
+    """Base class of every acceleration structure: one contract for ray and point
+    traversal.
 
-    Required (each structure defines them):
+    Required (each structure defines them; a class that leaves one out fails when it is
+    defined, with ``TypeError`` naming what is missing):
 
     * ``triangles``: a :class:`~jaxcast.geometry.TriangleTable`, the triangles in the
       structure's own row order with their input face indices.
     * ``build(mesh, ...)`` (classmethod): build on the host from a :class:`~jaxcast.Mesh`
       or a list of them (decorated with :func:`accepts_meshes`).
-    * ``traversal_init(lanes) -> state``: per-lane traversal state (a pytree of
-      ``(P, ...)`` arrays) for the rays of ``lanes``.
-    * ``traversal_step(state, lanes, acc, acc_state, kernel) -> (state, acc_state)``:
-      one loop iteration. Candidate triangles go through :func:`test_triangles`, which
-      runs the kernel and hands the hits to the query's accumulator ``acc``.
-    * ``traversal_active(state) -> (P,) bool``: lanes with work left.
+    * Ray traversal, over :class:`~jaxcast.kernels.RayLanes` (one ray per lane):
+
+      - ``traversal_init(lanes) -> state``: per-lane traversal state (a pytree of
+        ``(P, ...)`` arrays);
+      - ``traversal_step(state, lanes, acc, acc_state, kernel) -> (state, acc_state)``:
+        one loop iteration. Candidate triangles go through :func:`test_triangles`,
+        which runs the kernel and hands the hits to the query's accumulator ``acc``;
+      - ``traversal_active(state) -> (P,) bool``: lanes with work left.
+
+    * Point traversal (closest point, distance, signed distance, and the near-surface
+      decision of ``contains``), over :class:`~jaxcast.kernels.PointLanes`:
+      ``point_traversal_init``, ``point_traversal_step(state, lanes, acc, acc_state)``
+      and ``point_traversal_active``, the same contract with
+      :func:`point_triangle_distance2` as the triangle test and squared distances as
+      the accumulator's ``t``. Answers are exact: every triangle the traversal skips is
+      farther than the one it reports.
 
     Defaulted here (override where the structure knows better):
 
-    * :meth:`traversal_restart`: lanes in ``mask`` start over with new rays.
+    * :meth:`traversal_restart`, :meth:`point_traversal_restart`: lanes in ``mask``
+      start over.
     * :meth:`traversal_view`: the arrays the jitted queries receive.
-    * :meth:`refit`, :attr:`nbytes`, :attr:`stats`.
+    * :meth:`face_coords`: the input face of a row, where hits are re-evaluated;
+      :attr:`point_triangles`: the rows point queries report.
+    * :meth:`row_vertex_ids`, :meth:`row_faces`: which rows share vertices (signed
+      distance's pseudonormals).
+    * :meth:`refit` (structures that cannot refit raise), :attr:`nbytes`,
+      :attr:`stats`.
+
+    An intermediate base class that leaves methods to its subclasses is declared
+    ``class Cells(Accelerator, abstract=True)``.
     """
 
     triangles: TriangleTable
+
+    def __init_subclass__(cls, abstract: bool = False, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if abstract:
+            return
+        missing = [name for name in REQUIRED_METHODS
+                   if getattr(cls, name) is getattr(Accelerator, name)]
+        if missing:
+            raise TypeError(
+                f"{cls.__name__} does not define {', '.join(missing)}, required of every "
+                "accelerator (see jaxcast.accel.base.Accelerator); an intermediate base "
+                f"class is declared `class {cls.__name__}(..., abstract=True)`")
+
+    @classmethod
+    def build(cls, mesh: Any, *args, **kwargs) -> "Accelerator":
+        raise NotImplementedError
 
     def traversal_init(self, lanes: kernels.RayLanes) -> Any:
         raise NotImplementedError
@@ -88,11 +115,26 @@ class Accelerator:
     def traversal_active(self, state: Any) -> jax.Array:
         raise NotImplementedError
 
+    def point_traversal_init(self, lanes: kernels.PointLanes) -> Any:
+        raise NotImplementedError
+
+    def point_traversal_step(self, state: Any, lanes: kernels.PointLanes, acc: "Accumulator",
+                             acc_state: Any) -> tuple[Any, Any]:
+        raise NotImplementedError
+
+    def point_traversal_active(self, state: Any) -> jax.Array:
+        raise NotImplementedError
+
     def traversal_restart(self, state: Any, mask: jax.Array, lanes: kernels.RayLanes) -> Any:
         """Lanes ``mask`` start over with the rays of ``lanes``; the others keep
         ``state``. By default a fresh :meth:`traversal_init` state is selected into
         them; structures that keep big per-lane buffers (a stack) reset only counters."""
         return select_lanes(mask, self.traversal_init(lanes), state)
+
+    def point_traversal_restart(self, state: Any, mask: jax.Array,
+                                lanes: kernels.PointLanes) -> Any:
+        """:meth:`traversal_restart` for the point traversal."""
+        return select_lanes(mask, self.point_traversal_init(lanes), state)
 
     def traversal_view(self) -> "Accelerator":
         """What the jitted queries receive. By default the accelerator itself; a
@@ -106,19 +148,42 @@ class Accelerator:
         where a structure splits faces into pieces (the BSP's fragments)."""
         return self.triangles.coords[rows]
 
+    @property
+    def point_triangles(self) -> TriangleTable:
+        """The triangle table whose rows the point traversal reports and the point
+        queries re-evaluate: :attr:`triangles`, except where a structure splits faces
+        into pieces that point queries must not see (the BSP sweeps its input faces)."""
+        return self.triangles
+
+    def row_vertex_ids(self) -> np.ndarray:
+        """``(F, 3)`` int32 ids of the vertices of each row of :attr:`point_triangles`,
+        equal where rows share a vertex: from the coordinates when they are concrete
+        (vertices at the same position are one), else from :meth:`row_faces` (an
+        accelerator refit inside ``jit``). ``ValueError`` where neither is known."""
+        coords = self.point_triangles.coords
+        if is_concrete(coords):
+            return welded_ids(np.asarray(coords)).astype(np.int32)
+        faces = self.row_faces()
+        if faces is not None and is_concrete(faces):
+            return np.asarray(faces, np.int32)
+        raise ValueError(
+            f"{type(self).__name__} has traced coordinates and no concrete faces: which "
+            "triangles share vertices is unknown; refit a concrete accelerator inside "
+            "jit (closing over it) instead")
+
+    def row_faces(self) -> Any:
+        """``(F, 3)`` int32 indices of the vertices of each row of
+        :attr:`point_triangles` into the built mesh's vertices, where the structure
+        keeps them (to :meth:`refit`); else ``None``."""
+        return None
+
     def refit(self, vertices: Any) -> "Accelerator":
         """The same structure over moved vertices ``(V, 3)``; jittable, differentiable."""
         raise NotImplementedError(f"{type(self).__name__} cannot be refit; build it again")
 
     def point_traversal(self) -> "PointTraversal":
-        """The traversal of point queries (closest point), over the same arrays: a
-        :class:`PointTraversal`. Structures that support it define
-        ``point_traversal_init/step/active/restart`` (same contract as the ray methods,
-        over :class:`~jaxcast.kernels.PointLanes`)."""
-        if not hasattr(self, "point_traversal_step"):
-            raise ValueError(
-                f"point queries support {', '.join(POINT_ACCELERATORS)}; "
-                f"got {type(self).__name__}: build a jc.BVH for them")
+        """The point traversal behind the ray traversal's method names, so the driver
+        runs point queries through the same lane pool."""
         return PointTraversal(self)
 
     @property
@@ -132,24 +197,12 @@ class Accelerator:
         return {**self.info.as_dict(), "nbytes": self.nbytes}
 
 
+#: What every concrete accelerator class defines itself.
+REQUIRED_METHODS = ("build", "traversal_init", "traversal_step", "traversal_active",
+                    "point_traversal_init", "point_traversal_step", "point_traversal_active")
+
+
 # --- checks of build and refit arguments, shared by every structure --------------------
-def check_int(name: str, value: Any, lo: int, hi: int | None = None) -> int:
-    """``value`` as an ``int`` in ``[lo, hi]`` (``hi=None``: no upper bound), else
-    ``ValueError`` naming ``name`` and the range. ``bool`` is not an integer here."""
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-    if not ok or value < lo or (hi is not None and value > hi):
-        allowed = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}"
-        raise ValueError(f"{name} must be an integer {allowed}, got {value!r}")
-    return int(value)
-
-
-def check_choice(name: str, value: Any, choices: tuple) -> Any:
-    """``value`` if it is one of ``choices``, else ``ValueError`` naming ``name``."""
-    if not isinstance(value, str) or value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
-    return value
-
-
 def check_build_mesh(mesh: Any) -> Mesh:
     """A :class:`~jaxcast.Mesh` with concrete vertices, as host builds need."""
     if not isinstance(mesh, Mesh):
@@ -254,10 +307,6 @@ def accepts_meshes(build):
         "\n        mesh's index in the list, and ``prim``, the face index within it"
         "\n        (see :func:`jaxcast.accel.base.accepts_meshes`).\n")
     return build_from_meshes
-
-
-#: Accelerators with a point traversal (closest point, distance, signed distance).
-POINT_ACCELERATORS = ("BVH", "BruteForce")
 
 
 @pytree_dataclass

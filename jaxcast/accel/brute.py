@@ -15,7 +15,22 @@ from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_int,
                    check_refit_vertices, point_triangle_distance2, triangle_distance)
 
-__all__ = ["BruteForce"]
+__all__ = ["BruteForce", "sweep_rows"]
+
+
+def sweep_rows(st: dict, lanes: Any, acc, acc_state, distance, rows: int, per_step: int):
+    """One iteration of a sweep over table rows ``0 .. rows-1``: each lane tests its
+    next ``per_step`` rows (``st["row"]`` onwards) and offers what it meets to the
+    accumulator. ``distance(row, valid, limit)`` is the ray's ``t`` or the point's
+    squared distance (``inf``: missed). Returns ``(state, acc_state)``; a lane is done
+    once ``st["row"] >= rows``."""
+    row = st["row"]
+    for k in range(per_step):
+        r = jnp.minimum(row + k, rows - 1)
+        d = distance(r, row + k < rows, acc.limit(acc_state, lanes))
+        acc_state = acc.update(acc_state, d < jnp.inf, d, r)
+    row = jnp.where(acc.done(acc_state), rows, row + per_step)
+    return dict(row=row), acc_state
 
 
 @pytree_dataclass
@@ -48,6 +63,9 @@ class BruteForce(Accelerator):
         return cls(triangles=table, faces=faces, num_vertices=mesh.num_vertices,
                    per_step=int(per_step), info=BuildInfo(time.perf_counter() - t0))
 
+    def row_faces(self) -> jax.Array:
+        return self.faces
+
     def refit(self, vertices: Any) -> "BruteForce":
         """The same triangles over moved vertices ``(V, 3)``; jittable, differentiable."""
         vertices = check_refit_vertices(vertices, self.num_vertices)
@@ -79,14 +97,7 @@ class BruteForce(Accelerator):
     def _sweep(self, st, lanes, acc, acc_state, distance):
         """The next ``per_step`` rows for every lane; ``distance(row, valid, limit)`` is
         the ray's ``t`` or the point's squared distance (``inf``: missed)."""
-        row = st["row"]
-        n = self.triangles.size
-        for k in range(self.per_step):
-            r = jnp.minimum(row + k, n - 1)
-            d = distance(r, row + k < n, acc.limit(acc_state, lanes))
-            acc_state = acc.update(acc_state, d < jnp.inf, d, r)
-        row = jnp.where(acc.done(acc_state), n, row + self.per_step)
-        return dict(row=row), acc_state
+        return sweep_rows(st, lanes, acc, acc_state, distance, self.triangles.size, self.per_step)
 
     # --- point traversal (closest point): the same sweep over all rows ---------------
     def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:

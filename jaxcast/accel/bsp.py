@@ -7,7 +7,10 @@ the far side of the node's plane, then the node's polygons, then the near side,
 lists the polygons back to front (:func:`painter_order`). Walked the other way round
 along a ray it lists them front to back, so the first polygon hit is the nearest
 (the accelerator protocol of :mod:`jaxcast.accel.base`, used by
-:func:`jaxcast.closest_hit` and :func:`jaxcast.any_hit` for 3D trees).
+:func:`jaxcast.closest_hit` and :func:`jaxcast.any_hit` for 3D trees). Point queries
+(:func:`jaxcast.closest_point`) sweep the input triangles (:attr:`BSP.point_triangles`,
+degenerate ones included), as :class:`jaxcast.BruteForce` does: exact, ``F / 2`` loop
+iterations per point.
 
 Conventions:
 
@@ -61,7 +64,9 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import Accelerator, BuildInfo, array_bytes, check_int, gather_rows, test_triangles
+from .base import (Accelerator, BuildInfo, array_bytes, check_int, gather_rows,
+                   point_triangle_distance2, test_triangles)
+from .brute import sweep_rows
 from .stack import NO_NODE, read_slot, write_slot
 
 __all__ = ["BSP", "painter_order", "SPLITTERS"]
@@ -69,6 +74,15 @@ __all__ = ["BSP", "painter_order", "SPLITTERS"]
 SPLITTERS = ("first", "random", "sampled")
 # Painter's stack holds visit entries (node id >= 0) and emit entries ``-2 - fragment``.
 _EMIT_CHUNK = 8  # fragments a node emits per loop iteration (more: it re-queues itself)
+# Rounding of a plane distance evaluated in the compute dtype at the scene's coordinates,
+# in ulps of the larger of its coordinate magnitude and diameter: the ray traversal's
+# margin on top of the build's tolerance (a dot product of 3 terms and an offset, with
+# room for the fragments' own rounding).
+PLANE_DISTANCE_ULPS = 64
+# The smallest "on the plane" tolerance, in float64 ulps of the diameter.
+MIN_TOLERANCE_ULPS = 8
+#: Input triangles a point query's lane tests per loop iteration (as BruteForce's default).
+POINT_SWEEP_PER_STEP = 2
 
 
 # --- build (host, NumPy) ---------------------------------------------------------------
@@ -288,18 +302,11 @@ def _build(polys: np.ndarray, splitter: str, eps: float, candidates: int, seed: 
         child_order = np.concatenate([4 * whole, 4 * span[parent] + prank])
         perm = np.lexsort((child_order, child_key))
         geo, src, child_key = child_geo[perm], child_src[perm], child_key[perm]
-        unique_keys, set_id = np.unique(child_key, return_inverse=True)
-        new_nodes = n_nodes + np.arange(unique_keys.size)
-        front = np.full(set_node.size, -1, np.int64)
-        back = np.full(set_node.size, -1, np.int64)
-        is_back = unique_keys % 2 == 1
-        front[unique_keys[~is_back] // 2] = new_nodes[~is_back]
-        back[unique_keys[is_back] // 2] = new_nodes[is_back]
+        set_id, new_nodes, front, back = _child_nodes(child_key, set_node.size, n_nodes)
         node_front.append(front)
         node_back.append(back)
         set_node = new_nodes
-        set_id = set_id.reshape(-1)
-        n_nodes += unique_keys.size
+        n_nodes += new_nodes.size
     node_src = np.concatenate(node_src)
     frag_node = np.concatenate(stored_node)
     perm = np.lexsort((np.concatenate(stored_key), frag_node))
@@ -322,13 +329,29 @@ def _build(polys: np.ndarray, splitter: str, eps: float, candidates: int, seed: 
     )
 
 
+def _child_nodes(child_key: np.ndarray, open_sets: int, n_nodes: int):
+    """The next level's nodes from the sorted child keys ``2 * set + (0 front, 1 back)``
+    of its polygons: ``(set_id, new_nodes, front, back)``, each polygon's new set, the
+    new nodes' ids (from ``n_nodes`` on), and each of the ``open_sets`` current sets'
+    front and back child (-1: none)."""
+    unique_keys, set_id = np.unique(child_key, return_inverse=True)
+    new_nodes = n_nodes + np.arange(unique_keys.size)
+    front = np.full(open_sets, -1, np.int64)
+    back = np.full(open_sets, -1, np.int64)
+    is_back = unique_keys % 2 == 1
+    front[unique_keys[~is_back] // 2] = new_nodes[~is_back]
+    back[unique_keys[is_back] // 2] = new_nodes[is_back]
+    return set_id.reshape(-1), new_nodes, front, back
+
+
 @pytree_dataclass
 class BSP(Accelerator):
     """A binary space partition over 2D segments or 3D triangles.
 
     Build with :meth:`BSP.build`; order with :func:`painter_order`; for 3D trees, cast
-    rays with :func:`jaxcast.closest_hit` / :func:`jaxcast.any_hit`. The layout and the
-    geometric conventions are in this module's docstring.
+    rays with :func:`jaxcast.closest_hit` / :func:`jaxcast.any_hit` and find closest
+    points with :func:`jaxcast.closest_point` (over :attr:`point_triangles`). The layout
+    and the geometric conventions are in this module's docstring.
     """
 
     fragments: jax.Array
@@ -386,12 +409,12 @@ class BSP(Accelerator):
         flat = polys.reshape(-1, polys.shape[-1])
         diameter = float(np.linalg.norm(flat.max(axis=0) - flat.min(axis=0)))
         # Scale-relative, but never below what the stored dtype can resolve.
-        eps = max(float(tolerance), 8 * float(np.finfo(np.float64).eps)) * diameter
+        eps = max(float(tolerance), MIN_TOLERANCE_ULPS * float(np.finfo(np.float64).eps)) * diameter
         host = _build(polys, splitter, eps, int(candidates), int(seed), float(split_weight))
         # Ray traversal tolerance: the build's, plus float rounding of plane distances
         # evaluated in the compute dtype at the scene's coordinates.
         extent = float(np.abs(flat).max())
-        margin = 2 * eps + 64 * float(np.finfo(dtype).eps) * max(extent, diameter)
+        margin = 2 * eps + PLANE_DISTANCE_ULPS * float(np.finfo(dtype).eps) * max(extent, diameter)
         i32 = lambda a: jnp.asarray(np.asarray(a, np.int32))  # noqa: E731
         obj = cls(
             fragments=jnp.asarray(host["fragments"], dtype),
@@ -438,8 +461,7 @@ class BSP(Accelerator):
     def triangles(self) -> TriangleTable:
         """The fragments as a triangle table (3D trees): rows are fragment ids, ``prim``
         is the input triangle (``source``)."""
-        if self.dim != 3:
-            raise ValueError("BSP ray casting needs a 3D tree of triangles; this tree holds 2D segments")
+        self._check_3d("ray casting")
         return TriangleTable(coords=self.fragments.reshape(-1, 9), prim=self.source)
 
     def face_coords(self, rows: jax.Array) -> jax.Array:
@@ -463,8 +485,7 @@ class BSP(Accelerator):
 
     # --- ray traversal (accelerator protocol, 3D) --------------------------------------
     def traversal_init(self, lanes: kernels.RayLanes) -> dict:
-        if self.dim != 3:
-            raise ValueError("BSP ray casting needs a 3D tree of triangles; this tree holds 2D segments")
+        self._check_3d("ray casting")
         p = lanes.ox.shape
         zero = jnp.zeros(p, jnp.int32)
         stack_size = max(self.depth, 1)
@@ -563,11 +584,50 @@ class BSP(Accelerator):
         return dict(node=node, lo=lo, hi=hi, stack=stack, stack_lo=stack_lo, stack_hi=stack_hi,
                     sp=sp, row=row, row_end=row_end), acc_state
 
+    # --- point traversal (closest point, 3D): a sweep over the input triangles -------
+    # A half-space bounds nothing but the distance to its plane, so a nearest-first
+    # descent tests nearly every fragment for a point off the mesh (all 208,089 of
+    # fandisk's default tree, 16 times its 12,946 triangles, from 1000 diagonals
+    # away): one test per input triangle costs less. Rows are input triangles
+    # (point_triangles), so the answer's feature (face, edge, vertex) and
+    # barycentrics are those of the input triangle.
+    @property
+    def point_triangles(self) -> TriangleTable:
+        """The input triangles as a triangle table (3D trees): row ``i`` is input
+        triangle ``i`` (``prim = i``), degenerate ones included. Point queries report
+        these rows."""
+        self._check_3d("closest-point search")
+        count = self.polygons.shape[0]
+        return TriangleTable(coords=self.polygons.reshape(count, 9),
+                             prim=jnp.arange(count, dtype=jnp.int32))
+
+    def _check_3d(self, what: str) -> None:
+        if self.dim != 3:
+            raise ValueError(f"BSP {what} needs a 3D tree of triangles; this tree holds 2D segments")
+
+    def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:
+        """Every input triangle from the first; lanes with ``max_d2 < 0`` have none."""
+        rows = self.point_triangles.size
+        return dict(row=jnp.where(lanes.max_d2 >= 0, 0, rows).astype(jnp.int32))
+
+    def point_traversal_active(self, st: dict) -> jax.Array:
+        return st["row"] < self.polygons.shape[0]
+
+    def point_traversal_step(self, st: dict, lanes: kernels.PointLanes, acc, acc_state):
+        """The next :data:`POINT_SWEEP_PER_STEP` input triangles of every lane."""
+        table = self.point_triangles
+
+        def distance(row, valid, limit):
+            return point_triangle_distance2(table, lanes, row, valid, limit)
+
+        return sweep_rows(st, lanes, acc, acc_state, distance, table.size, POINT_SWEEP_PER_STEP)
 
 
 # --- painter's order ------------------------------------------------------------------------
 @functools.partial(jax.jit, static_argnames=("cull_backfaces",))
-def _painter_order(tree: BSP, viewer: jax.Array, cull_backfaces: bool) -> jax.Array:
+def painter_order_unchecked(tree: BSP, viewer: jax.Array, cull_backfaces: bool) -> jax.Array:
+    """:func:`painter_order` with its arguments known good (jitted; for callers that
+    checked them, or trace them)."""
     m = tree.num_fragments
     dim = tree.dim
     dtype = tree.node_plane.dtype
@@ -652,4 +712,4 @@ def painter_order(tree: BSP, viewer: Any, cull_backfaces: bool = False) -> jax.A
             raise ValueError(f"viewer must be a finite point, got {v.tolist()}")
     if not isinstance(cull_backfaces, (bool, np.bool_)):
         raise ValueError(f"cull_backfaces must be a bool, got {cull_backfaces!r}")
-    return _painter_order(tree, jnp.asarray(viewer), cull_backfaces=bool(cull_backfaces))
+    return painter_order_unchecked(tree, jnp.asarray(viewer), cull_backfaces=bool(cull_backfaces))

@@ -37,6 +37,7 @@ from .._shapes import SMALLEST_TABLE, bucket, pad_rows, stack_bucket
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from . import bvh_host
+from .bvh_device import build_device, tree_bounds
 from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_choice, check_int,
                    check_refit_vertices, gather_rows, point_triangle_distance2,
                    triangle_distance)
@@ -46,6 +47,11 @@ __all__ = ["BVH"]
 
 BUILD_METHODS = ("auto", "host", "sah", "device")
 MAX_LEAF_SIZE = 16  # a power of two: leaf codes are split with shifts
+MAX_BINS = 256
+# The SAH reference build gives nodes of at most SMALL_NODE_TRIANGLES_PER_BIN *
+# SMALL_NODE_BINS triangles that many bins: more bins than triangles find no better split.
+SMALL_NODE_BINS = 8
+SMALL_NODE_TRIANGLES_PER_BIN = 4
 _LEAF_SHIFT = MAX_LEAF_SIZE.bit_length() - 1
 # The leaf queue packs a row and a count (0 to MAX_LEAF_SIZE) into one int32.
 _QUEUE_BITS = _LEAF_SHIFT + 1
@@ -120,8 +126,8 @@ def _sah_split_by_size(bmin, bmax, cent, counts_node, starts_node, bins):
     bins on three axes costs far more than the triangles themselves, and more bins
     than triangles cannot find better splits.
     """
-    small_bins = min(bins, 8)
-    small = counts_node <= 4 * small_bins
+    small_bins = min(bins, SMALL_NODE_BINS)
+    small = counts_node <= SMALL_NODE_TRIANGLES_PER_BIN * small_bins
     if small.all() or not small.any():
         return _sah_split(bmin, bmax, cent, counts_node, starts_node,
                           small_bins if small.all() else bins)
@@ -353,8 +359,6 @@ def _refit_arrays(triangles, faces, children, leaf_rows, levels, vertices):
     if levels:
         return coords, _refit_bounds(fixed, children, leaf_rows, levels)
     # A device-built tree: its depth is data, not a static list of levels.
-    from .bvh_device import tree_bounds
-
     return coords, tree_bounds(fixed, children, leaf_rows)
 
 
@@ -420,13 +424,17 @@ class BVH(Accelerator):
             raise ValueError(f"mesh.vertices is traced: method={method!r} builds on the host "
                              "and needs concrete vertices; use method='device' (or 'auto')")
         leaf_size = check_int("leaf_size", leaf_size, 1, MAX_LEAF_SIZE)
-        bins = check_int("bins", bins, 2, 256)
+        bins = check_int("bins", bins, 2, MAX_BINS)
         if mesh.num_faces > MAX_FACES:
             raise ValueError(f"mesh has {mesh.num_faces} faces; at most {MAX_FACES} are supported")
         if method == "device":
-            from .bvh_device import build_device
-
             return build_device(cls, mesh, int(leaf_size))
+        return cls._build_on_host(mesh, int(leaf_size), int(bins), method)
+
+    @classmethod
+    def _build_on_host(cls, mesh: Mesh, leaf_size: int, bins: int, method: str) -> "BVH":
+        """The host builds (``method`` ``"host"`` or ``"sah"``) of :meth:`build`, with
+        arguments checked."""
         t0 = time.perf_counter()
         dtype = float_dtype(mesh.vertices)
         faces = np.asarray(mesh.faces).astype(np.int32, copy=False)
@@ -437,13 +445,13 @@ class BVH(Accelerator):
         if method == "sah":
             lo64, hi64 = _triangle_boxes(np.take(np.asarray(mesh.vertices, np.float64),
                                                  faces.ravel(), axis=0).reshape(-1, 9))
-            order, nodes = _build_topology(lo64, hi64, int(leaf_size), int(bins))
+            order, nodes = _build_topology(lo64, hi64, leaf_size, bins)
             del lo64, hi64
             sorted_boxes = None
         else:
-            order, nodes, sorted_boxes = bvh_host.build_topology(tri_lo, tri_hi, int(leaf_size),
-                                                                 int(bins))
-        children, leaf_rows, depth, kid = _flatten(nodes, int(leaf_size))
+            order, nodes, sorted_boxes = bvh_host.build_topology(tri_lo, tri_hi, leaf_size,
+                                                                 bins)
+        children, leaf_rows, depth, kid = _flatten(nodes, leaf_size)
         levels = _depth_levels(depth)
         coords = np.take(coords, order, axis=0)
         if kid is None:
@@ -455,7 +463,7 @@ class BVH(Accelerator):
         del tri_lo, tri_hi, sorted_boxes
         bvh = cls._assemble(coords, bounds, np.take(faces, order, axis=0), order.astype(np.int32),
                             children, leaf_rows, levels, mesh.num_vertices, int(depth.max()) + 1,
-                            int(leaf_size), None)
+                            leaf_size, None)
         jax.block_until_ready(bvh.node_bounds)
         seconds = time.perf_counter() - t0
         n_leaves = int(np.count_nonzero(children < 0))  # the leaves hold every triangle once
@@ -480,6 +488,9 @@ class BVH(Accelerator):
             leaf_rows=leaf_rows, levels=levels, num_vertices=num_vertices,
             stack_size=stack_size, leaf_size=leaf_size, info=info,
         )
+
+    def row_faces(self) -> jax.Array:
+        return self.faces
 
     def refit(self, vertices: Any) -> "BVH":
         """The same tree over moved vertices: ``(V, 3)``, same count as the built mesh.

@@ -37,20 +37,11 @@ from .. import kernels
 from .._pytree import replace
 from ..geometry import TriangleTable, float_dtype
 from .base import BuildInfo
+from .morton import morton30
 
-__all__ = ["build_device", "morton30", "tree_bounds"]
+__all__ = ["build_device", "tree_bounds"]
 
 _MAX_LEAF = 16  # matches bvh.MAX_LEAF_SIZE: leaf codes are -1 - (start * 16 + count - 1)
-
-
-def _spread10(x):
-    """Insert two zero bits between the low 10 bits of uint32 ``x``."""
-    x = x & jnp.uint32(0x3FF)
-    x = (x | (x << 16)) & jnp.uint32(0x030000FF)
-    x = (x | (x << 8)) & jnp.uint32(0x0300F00F)
-    x = (x | (x << 4)) & jnp.uint32(0x030C30C3)
-    x = (x | (x << 2)) & jnp.uint32(0x09249249)
-    return x
 
 
 def _triangle_boxes(coords):
@@ -60,18 +51,6 @@ def _triangle_boxes(coords):
     lo = jnp.where(finite[:, None], pts.min(axis=1), jnp.inf)
     hi = jnp.where(finite[:, None], pts.max(axis=1), -jnp.inf)
     return lo, hi, finite
-
-
-def morton30(points, finite):
-    """``(N,)`` uint32 30-bit Morton codes of ``points`` ``(N, 3)`` in the box of the
-    ``finite`` ones (``(N,)`` bool); code 0 where not finite."""
-    cmin = jnp.where(finite[:, None], points, jnp.inf).min(axis=0)
-    cmax = jnp.where(finite[:, None], points, -jnp.inf).max(axis=0)
-    extent = cmax - cmin
-    scale = jnp.where(extent > 0, 1024.0 / jnp.where(extent > 0, extent, 1), 0.0)
-    q = jnp.where(finite[:, None], (points - cmin) * scale, 0.0)
-    q = jnp.clip(jnp.nan_to_num(q), 0, 1023).astype(jnp.uint32)
-    return (_spread10(q[:, 0]) << 2) | (_spread10(q[:, 1]) << 1) | _spread10(q[:, 2])
 
 
 def _morton(lo, hi, finite):

@@ -25,42 +25,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["build_topology", "morton_codes"]
+from .morton import HOST_BITS, morton_codes
+
+__all__ = ["build_topology"]
 
 GROUP = 64  # most triangles in a group of cells
 GROUP_SPLIT = 512  # nodes of more groups than this split over groups
 CELL = 8  # most triangles in a cell
-_BITS = 21  # per axis: 63-bit codes
-
-
-def _spread_table(bits: int) -> np.ndarray:
-    """``(2**bits,)`` uint64: each index with two zero bits inserted between its bits."""
-    x = np.arange(2**bits, dtype=np.uint64)
-    out = np.zeros_like(x)
-    for i in range(bits):
-        out |= ((x >> np.uint64(i)) & np.uint64(1)) << np.uint64(3 * i)
-    return out
-
-
-_SPREAD = _spread_table(11)  # 21-bit coordinates in two lookups
-
-
-def _spread_bits(x: np.ndarray) -> np.ndarray:
-    """Insert two zero bits between the low 21 bits of ``x`` (uint32 or uint64)."""
-    x = x.astype(np.uint32, copy=False) & np.uint32(0x1FFFFF)
-    return _SPREAD[x & np.uint32(0x7FF)] | (_SPREAD[x >> np.uint32(11)] << np.uint64(33))
-
-
-def morton_codes(cent: np.ndarray) -> np.ndarray:
-    """``(F,)`` uint64 Morton codes of points ``(F, 3)`` quantized to their bounding box."""
-    lo = np.array([cent[:, d].min() for d in range(3)])  # per column: one pass each
-    hi = np.array([cent[:, d].max() for d in range(3)])
-    extent = np.where(hi > lo, hi - lo, 1.0)
-    q = ((cent - lo) * ((2**_BITS - 1) / extent)).astype(np.uint32)
-    code = _spread_bits(q[:, 0]) << np.uint64(2)
-    code |= _spread_bits(q[:, 1]) << np.uint64(1)
-    code |= _spread_bits(q[:, 2])
-    return code
 
 
 def _morton_order(code: np.ndarray) -> np.ndarray:
@@ -91,7 +62,7 @@ def _cell_clusters(code: np.ndarray, max_size: int) -> np.ndarray:
     diff = code[1:] ^ code[:-1]
     # Occupied cells shrink with the level: bisect for the finest level with enough
     # codes per cell (the coarsest level if none has).
-    levels = list(range(0, 3 * _BITS + 3, 3))
+    levels = list(range(0, 3 * HOST_BITS + 3, 3))
     lo_i, hi_i = 0, len(levels) - 1
     while lo_i < hi_i:
         mid = (lo_i + hi_i) // 2
@@ -227,6 +198,27 @@ def _size_class(count):
     return np.searchsorted(np.array([c for c, _ in _SIZE_CLASSES]), count).astype(np.int8)
 
 
+def _stage_splits(x, count, offs, seg, bins, trav_cost, leaf_size):
+    """Binned SAH splits of the live nodes of a stage, one size class at a time (fewer
+    bins for small nodes): ``(go_left (E,), leaf (K,))`` for their elements ``x`` (rows
+    0-5 boxes, row 6 weights; node ``i`` owns ``count[i]`` elements from ``offs[i]``,
+    ``seg`` the node of each element)."""
+    cent = x[0:3] + x[3:6]
+    go_left = np.empty(x.shape[1], bool)
+    leaf = np.zeros(count.size, bool)
+    bounds = np.searchsorted(_size_class(count), np.arange(len(_SIZE_CLASSES) + 2))
+    for c in range(len(_SIZE_CLASSES) + 1):
+        n0, n1 = bounds[c], bounds[c + 1]
+        if n0 == n1:
+            continue
+        nb = min(_SIZE_CLASSES[c][1] if c < len(_SIZE_CLASSES) else bins, bins)
+        e0, e1 = offs[n0], offs[n1 - 1] + count[n1 - 1]
+        go_left[e0:e1], leaf[n0:n1] = _best_splits(
+            x[0:3, e0:e1], x[3:6, e0:e1], cent[:, e0:e1], x[6, e0:e1], count[n0:n1],
+            offs[n0:n1] - e0, seg[e0:e1] - np.int32(n0), nb, trav_cost, leaf_size)
+    return go_left, leaf
+
+
 def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, trav_cost,
                leaf_size, min_count=1):
     """Split nodes ``ids`` (element ranges ``start, count``) top-down by binned SAH
@@ -254,21 +246,7 @@ def _sah_stage(nodes: _Nodes, lo, hi, weight, ids, start, count, depth, bins, tr
         offs = np.zeros(k, np.int64)
         np.cumsum(count[:-1], out=offs[1:])
         seg = np.repeat(np.arange(k, dtype=np.int32), count)
-        cent = x[0:3] + x[3:6]
-        go_left = np.empty(el.size, bool)
-        leaf = np.zeros(k, bool)
-        cls = _size_class(count)
-        bounds = np.searchsorted(cls, np.arange(len(_SIZE_CLASSES) + 2))
-        for c in range(len(_SIZE_CLASSES) + 1):
-            n0, n1 = bounds[c], bounds[c + 1]
-            if n0 == n1:
-                continue
-            nb = min(_SIZE_CLASSES[c][1] if c < len(_SIZE_CLASSES) else bins, bins)
-            e0, e1 = offs[n0], offs[n1 - 1] + count[n1 - 1]
-            go_left[e0:e1], leaf[n0:n1] = _best_splits(
-                x[0:3, e0:e1], x[3:6, e0:e1], cent[:, e0:e1], x[6, e0:e1], count[n0:n1],
-                offs[n0:n1] - e0, seg[e0:e1] - np.int32(n0), nb, trav_cost, leaf_size)
-        del cent
+        go_left, leaf = _stage_splits(x, count, offs, seg, bins, trav_cost, leaf_size)
         if leaf.any():
             sah_leaves.append(ids[leaf])
             go_left[np.repeat(leaf, count)] = True  # stays whole; dropped below

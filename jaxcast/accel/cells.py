@@ -1,11 +1,14 @@
 """Cell listing shared by the grid and the octree: which triangles overlap which
 axis-aligned cells (host, NumPy), and what both structures do alike at query time
-(refit within the listing margin, memory statistics).
+(refit within the listing margin, memory statistics, the listed-triangle tests).
 
 Triangles are listed in every cell they overlap after the cell was grown by a
 ``margin`` on every side (a small fraction of a cell, and at least about 100 float32
 ulps of the scene's coordinates), so rounding in the walk's cell choice, in the hit
-point and in the listing test never drops a triangle a ray meets.
+point and in the listing test never drops a triangle a ray meets. For point queries:
+every point of a triangle lies in a cell that lists it, so a walk that skips the
+cells whose box (grown by the margin) lies farther than the best distance found so
+far never skips the nearest triangle.
 """
 
 from __future__ import annotations
@@ -16,16 +19,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from .._shapes import pad_rows, table_bucket
 from ..geometry import TriangleTable
 from .base import (Accelerator, BuildInfo, array_bytes, check_choice, check_refit_vertices,
-                   gather_rows, test_triangles)
+                   gather_rows, point_triangle_distance2, test_triangles)
 
 __all__ = ["OVERLAP_TESTS", "check_overlap", "scene_box", "listing_margin",
            "triangle_box_overlap", "list_cells", "CellListed"]
 
 OVERLAP_TESTS = ("triangle", "box")
+# A flat scene axis is padded to this fraction of the largest extent.
+THINNEST_AXIS = 1e-3
+# Cells are grown for listing by this fraction of the smallest cell, and at least by this
+# fraction of the largest coordinate magnitude (2^-16: about 128 float32 ulps), so a
+# triangle on a cell face is listed in both cells whatever the rounding.
+LISTING_MARGIN = 1e-3
+LISTING_MARGIN_OF_SCALE = 2.0**-16
 _PAIR_CHUNK = 1 << 22  # (cell, triangle) candidate pairs tested at once on the host
 
 
@@ -39,7 +50,7 @@ def scene_box(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     cell has a positive size."""
     lo, hi = pts.min(axis=(0, 1)), pts.max(axis=(0, 1))
     extent = hi - lo
-    thinnest = 1e-3 * extent.max() if extent.max() > 0 else 1.0
+    thinnest = THINNEST_AXIS * extent.max() if extent.max() > 0 else 1.0
     pad = np.maximum(thinnest - extent, 0) / 2
     return lo - pad, hi + pad
 
@@ -48,7 +59,7 @@ def listing_margin(lo: np.ndarray, hi: np.ndarray, cell: np.ndarray) -> float:
     """How far (scene units) cells are grown for listing: 1e-3 of the smallest cell, and
     at least 2^-16 (about 128 float32 ulps) of the largest coordinate magnitude."""
     scale = float(max(np.abs(lo).max(), np.abs(hi).max(), (hi - lo).max()))
-    return float(max(1e-3 * cell.min(), 2.0**-16 * scale))
+    return float(max(LISTING_MARGIN * cell.min(), LISTING_MARGIN_OF_SCALE * scale))
 
 
 def triangle_box_overlap(v0, v1, v2, center, half) -> np.ndarray:
@@ -137,8 +148,14 @@ def _check_within_margin(vertices: Any, num_vertices: int, anchor: Any, margin: 
     return vertices
 
 
+def _listed_row(listed: jax.Array, row: jax.Array, row_end: jax.Array):
+    """``(pending, tri_row)``: lanes whose loaded cell has triangles left, and the
+    triangle-table row ``listed[row]`` (clamped in range where nothing is pending)."""
+    return row < row_end, gather_rows(listed, jnp.minimum(row, listed.shape[0] - 1))
+
+
 @pytree_dataclass
-class CellListed(Accelerator):
+class CellListed(Accelerator, abstract=True):
     """What a structure of listed cells (grid, octree) has alike: its triangles in input
     face order, the listing ``margin``, and for refit the ``faces`` and the built
     ``anchor`` vertices. It refits only within the margin, and counts the arrays
@@ -151,6 +168,9 @@ class CellListed(Accelerator):
     anchor: jax.Array
     num_vertices: int = static_field()
     info: BuildInfo = static_field()
+
+    def row_faces(self) -> jax.Array:
+        return self.faces
 
     def refit(self, vertices: Any):
         """The same cell lists over moved vertices ``(V, 3)``; jittable, differentiable.
@@ -184,10 +204,19 @@ class CellListed(Accelerator):
         """Test, in every lane whose loaded cell has triangles left (``row < row_end``),
         the triangle at ``listed[row]``; returns the advanced ``row`` and the updated
         accumulator state. ``listed`` is the ``(R,)`` cell-list array."""
-        pending = row < row_end
-        tri_row = gather_rows(listed, jnp.minimum(row, listed.shape[0] - 1))
+        pending, tri_row = _listed_row(listed, row, row_end)
         acc_state = test_triangles(self.triangles, lanes, tri_row, pending, acc, acc_state, kernel)
         return row + pending.astype(jnp.int32), acc_state
+
+    def measure_listed_triangle(self, listed: jax.Array, row: jax.Array, row_end: jax.Array,
+                                lanes: kernels.PointLanes, acc, acc_state):
+        """:meth:`test_listed_triangle` for point lanes: the squared distance from each
+        lane's point to the triangle at ``listed[row]`` is offered to the accumulator
+        where it is within its limit (the best so far)."""
+        pending, tri_row = _listed_row(listed, row, row_end)
+        d2 = point_triangle_distance2(self.triangles, lanes, tri_row, pending,
+                                      acc.limit(acc_state, lanes))
+        return row + pending.astype(jnp.int32), acc.update(acc_state, d2 < jnp.inf, d2, tri_row)
 
     @property
     def nbytes(self) -> int:

@@ -30,6 +30,13 @@ it. A popped entry whose entry distance lies beyond the nearest hit so far is sk
 As in the grid, hits are kept whichever leaf they were met in, and a leaf is skipped
 only once the nearest hit lies before where the ray enters it: the voxel-membership
 rule applied at the visit, never losing a triangle to rounding at a boundary.
+
+Point queries (closest point, distance) walk the same way with the squared distance
+from the point to each octant's box (grown by the margin) as the key: octants that
+hold nothing or lie beyond the best squared distance so far are dropped, the others
+pushed nearest on top, and a popped entry beyond the best distance is skipped; the
+walk stops when the stack is empty. The nearest point of every triangle lies in a
+leaf that lists it, so every skipped triangle is farther than the answer.
 """
 
 from __future__ import annotations
@@ -45,7 +52,7 @@ from .._pytree import pytree_dataclass, replace, static_field
 from .._shapes import stack_bucket
 from ..geometry import Mesh, TriangleTable, float_dtype
 from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows
-from .stack import NO_NODE, read_slot
+from .stack import NO_NODE, pop_within, read_slot, restart_counters
 from .cells import CellListed, check_overlap, listing_margin, scene_box, triangle_box_overlap
 
 __all__ = ["Octree", "default_max_depth"]
@@ -147,7 +154,7 @@ class Octree(CellListed):
     """An octree over a triangle mesh (see this module's docstring for the layout).
 
     Build with :meth:`Octree.build`; query with :func:`jaxcast.closest_hit`,
-    :func:`jaxcast.any_hit`.
+    :func:`jaxcast.any_hit`, :func:`jaxcast.closest_point` and the other queries.
     """
 
     # Besides the fields of CellListed (triangles, margin, faces, anchor):
@@ -240,11 +247,18 @@ class Octree(CellListed):
                                  "leaf_tris": 0}, stack_size=stack_bucket(self.stack_size))
 
     # --- traversal -----------------------------------------------------------------
+    # Per-lane state, alike for rays and points:
+    #   node      internal node, leaf code (< 0) waiting to be loaded, or NO_NODE
+    #   stack, stack_t, sp  entries still to visit and their entry keys (a ray's entry
+    #             t, a point's squared box distance), nearest on top
+    #   row, row_end  the loaded leaf's remaining triangle references
     def traversal_init(self, lanes: kernels.RayLanes) -> dict:
-        p = lanes.ox.shape
-        return dict(self.traversal_init_counters(lanes),
-                    stack=jnp.zeros(p + (self.stack_size,), jnp.int32),
-                    stack_t=jnp.zeros(p + (self.stack_size,), lanes.ox.dtype))
+        return self._walk_init(self.traversal_init_counters(lanes), lanes.ox.dtype)
+
+    def _walk_init(self, counters: dict, dtype) -> dict:
+        p = counters["node"].shape
+        return dict(counters, stack=jnp.zeros(p + (self.stack_size,), jnp.int32),
+                    stack_t=jnp.zeros(p + (self.stack_size,), dtype))
 
     def traversal_active(self, st: dict) -> jax.Array:
         return (st["node"] != NO_NODE) | (st["row"] < st["row_end"]) | (st["sp"] > 0)
@@ -252,14 +266,18 @@ class Octree(CellListed):
     def traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.RayLanes) -> dict:
         """Lanes in ``mask`` start over with rays ``lanes``; the stacks are left as they
         are (``sp = 0`` empties them), so their buffers are never copied."""
-        fresh = self.traversal_init_counters(lanes)
-        return dict(st, **{k: jnp.where(mask, v, st[k]) for k, v in fresh.items()})
+        return restart_counters(st, mask, self.traversal_init_counters(lanes))
 
     def traversal_init_counters(self, lanes: kernels.RayLanes) -> dict:
         b = self.root_box
         hit, _ = kernels.ray_box(lanes, b[0], b[1], b[2], b[3], b[4], b[5], lanes.tmax)
-        zero = jnp.zeros(lanes.ox.shape, jnp.int32)
-        return dict(node=jnp.where(hit, self.root_code, NO_NODE), sp=zero, row=zero,
+        return self._counters(hit)
+
+    def _counters(self, reach: jax.Array) -> dict:
+        """Fresh counters: lanes ``reach`` start at the root, the others have nothing to
+        visit."""
+        zero = jnp.zeros(reach.shape, jnp.int32)
+        return dict(node=jnp.where(reach, self.root_code, NO_NODE), sp=zero, row=zero,
                     row_end=zero)
 
     def _octant_entries(self, node: jax.Array, lanes: kernels.RayLanes, limit: jax.Array):
@@ -294,10 +312,24 @@ class Octree(CellListed):
         """One iteration: test one triangle of the loaded leaf (if any) and, at the same
         time, advance through the tree (expand an internal node into its octants the
         ray meets, nearest first; or load a leaf once the previous one is done)."""
+        def test_leaf_triangle(row, row_end, acc_state):
+            return self.test_listed_triangle(self.leaf_tris, row, row_end, lanes, acc,
+                                             acc_state, kernel)
+
+        def octant_keys(node, limit):
+            hits, t_near = self._octant_entries(node, lanes, limit)
+            return jnp.where(hits, t_near, jnp.inf)
+
+        return self._walk(st, lanes, acc, acc_state, test_leaf_triangle, octant_keys)
+
+    def _walk(self, st: dict, lanes, acc, acc_state, test_leaf_triangle, octant_keys):
+        """The step both traversals share. ``test_leaf_triangle(row, row_end, acc_state)
+        -> (row, acc_state)`` tests the loaded leaf's next triangle; ``octant_keys(node,
+        limit)`` gives ``(P, 8)`` keys of internal ``node``'s octants (a ray's entry
+        ``t``, a point's squared box distance), ``inf`` where missed or beyond ``limit``."""
         node, stack, stack_t, sp = st["node"], st["stack"], st["stack_t"], st["sp"]
-        row, row_end = st["row"], st["row_end"]
-        row, acc_state = self.test_listed_triangle(self.leaf_tris, row, row_end, lanes, acc,
-                                                   acc_state, kernel)
+        row, acc_state = test_leaf_triangle(st["row"], st["row_end"], acc_state)
+        row_end = st["row_end"]
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
 
@@ -305,9 +337,9 @@ class Octree(CellListed):
         is_leaf = node < 0
         safe = jnp.where(is_internal, node, 0)
         kids = gather_rows(self.node_children, safe)  # (P, 8)
-        hits, t_near = self._octant_entries(safe, lanes, limit)
-        ok = hits & (kids != NO_NODE)
-        keys = jnp.where(ok, t_near, jnp.inf)
+        keys = octant_keys(safe, limit)
+        ok = (keys < jnp.inf) & (kids != NO_NODE)
+        keys = jnp.where(ok, keys, jnp.inf)
         codes = jnp.where(ok, kids, NO_NODE)
         # Entry order of the octants. XLA's sort is never fused, so its operands are
         # computed once per element, where a rank count written as elementwise ops is
@@ -338,17 +370,54 @@ class Octree(CellListed):
         # the ray enters beyond the nearest hit so far are skipped (several per step).
         want = (is_internal & ~descend) | load | (node == NO_NODE)
         node = jnp.where(want, NO_NODE, node)
-        for _ in range(_POPS_PER_STEP):
-            take = want & (sp > 0)
-            code = read_slot(stack, sp - 1)
-            t_top = read_slot(stack_t, sp - 1)
-            sp = sp - take.astype(jnp.int32)
-            use = take & (t_top <= limit)
-            node = jnp.where(use, code, node)
-            want = want & ~use
+        node, sp = pop_within(lambda slot: (read_slot(stack, slot), read_slot(stack_t, slot)),
+                              sp, want, node, limit, _POPS_PER_STEP)
         # A lane whose answer is final (any-hit) stops here.
         node = jnp.where(done, NO_NODE, node)
         sp = jnp.where(done, 0, sp)
         row_end = jnp.where(done, row, row_end)
         return dict(node=node, stack=stack, stack_t=stack_t, sp=sp, row=row,
                     row_end=row_end), acc_state
+
+    # --- point traversal (closest point) --------------------------------------------
+    # The ray traversal's state and step (see _walk) with squared point distances as
+    # the keys (module docstring).
+    def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:
+        return self._walk_init(self._point_counters(lanes), lanes.px.dtype)
+
+    def point_traversal_active(self, st: dict) -> jax.Array:
+        return self.traversal_active(st)
+
+    def point_traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.PointLanes) -> dict:
+        """As :meth:`traversal_restart`: counters only."""
+        return restart_counters(st, mask, self._point_counters(lanes))
+
+    def _point_counters(self, lanes: kernels.PointLanes) -> dict:
+        b = self.root_box
+        return self._counters(kernels.point_box_distance2(lanes, *(b[k] for k in range(6)))
+                              <= lanes.max_d2)
+
+    def point_traversal_step(self, st: dict, lanes: kernels.PointLanes, acc, acc_state):
+        """One iteration of the point traversal: :meth:`traversal_step` with point
+        distances for the octant and triangle tests."""
+        def test_leaf_triangle(row, row_end, acc_state):
+            return self.measure_listed_triangle(self.leaf_tris, row, row_end, lanes, acc, acc_state)
+
+        def octant_keys(node, limit):
+            d2 = self._octant_distances2(node, lanes)
+            return jnp.where(d2 <= limit[:, None], d2, jnp.inf)
+
+        return self._walk(st, lanes, acc, acc_state, test_leaf_triangle, octant_keys)
+
+    def _octant_distances2(self, node: jax.Array, lanes: kernels.PointLanes) -> jax.Array:
+        """``(P, 8)`` squared distance from each lane's point to the octants of internal
+        ``node`` (``(P,)``), each grown by the margin, octant ``j`` in column ``j``."""
+        cube = gather_rows(self.node_cube, node)
+        half = cube[..., 3:4] * 0.5
+        m = self.margin
+        upper = jnp.asarray(_OCTANTS, half.dtype)  # (8, 3): 1 where the octant is the upper half
+        lo = [cube[..., a:a + 1] + upper[None, :, a] * half - m for a in range(3)]
+        hi = [x + half + 2 * m for x in lo]
+        column = kernels.PointLanes(px=lanes.px[:, None], py=lanes.py[:, None],
+                                    pz=lanes.pz[:, None], max_d2=lanes.max_d2[:, None])
+        return kernels.point_box_distance2(column, *lo, *hi)

@@ -1,19 +1,22 @@
 """Accumulators: what a query keeps per lane while traversal offers it hits.
 
-Each implements :class:`jaxcast.accel.base.Accumulator`. Traversal never knows which
+Each implements :class:`Accumulator`. Traversal never knows which
 query it serves; the accumulator tells it how far a ray still needs to look
 (:meth:`limit`) and when a lane's answer is final (:meth:`done`).
 """
 
 from __future__ import annotations
 
+from typing import Any, Protocol
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import kernels
 from ..geometry import face_normal
 
-__all__ = ["ClosestAccumulator", "AnyAccumulator", "KNearestAccumulator",
+__all__ = ["Accumulator", "ClosestAccumulator", "AnyAccumulator", "KNearestAccumulator",
            "NearestPointAccumulator", "DEDUP_ULPS", "coordinate_scale"]
 
 # Two hits on one ray count as one crossing when they face the same way and their
@@ -21,6 +24,21 @@ __all__ = ["ClosestAccumulator", "AnyAccumulator", "KNearestAccumulator",
 # scale (see KNearestAccumulator). 32 ulps is far above the few ulps the watertight
 # kernel's t differs by between the two faces of an edge, and far below any feature.
 DEDUP_ULPS = 32
+
+
+class Accumulator(Protocol):
+    """What a query keeps per lane while traversal offers it hits."""
+
+    def init(self, lanes: kernels.RayLanes) -> Any: ...
+
+    def limit(self, state: Any, lanes: kernels.RayLanes) -> jax.Array:
+        """``(P,)`` farthest ``t`` still of interest (prunes boxes and triangles)."""
+
+    def update(self, state: Any, hit: jax.Array, t: jax.Array, row: jax.Array) -> Any:
+        """Offer hits at distance ``t`` on triangle-table rows ``row`` where ``hit``."""
+
+    def done(self, state: Any) -> jax.Array:
+        """``(P,)`` lanes whose answer is final (any-hit found something)."""
 
 
 def coordinate_scale(accel, dtype) -> jax.Array:

@@ -1,39 +1,26 @@
-"""Ray queries: closest hit, any hit, the k nearest crossings, crossing counts, and
-inside/outside tests by parity rays. Each is an accumulator run through the shared
-driver (:func:`jaxcast.query.driver.trace`) against any accelerator.
+"""Ray queries: closest hit, any hit, the k nearest crossings and crossing counts.
+Each is an accumulator run through the shared driver
+(:func:`jaxcast.query.driver.trace`) against any accelerator.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .._shapes import pad_rows
-from ..geometry import float_dtype
-from ..rays import EMPTY_TMAX, EMPTY_TMIN, as_points, unchecked_rays
-from .accumulators import (DEDUP_ULPS, AnyAccumulator, ClosestAccumulator,
-                           KNearestAccumulator, coordinate_scale)
-from .driver import (DEFAULT_POOL_SIZE, check_positive_int, check_query, check_rays,
+from ..rays import EMPTY_TMAX, EMPTY_TMIN, unchecked_rays
+from .accumulators import AnyAccumulator, ClosestAccumulator, KNearestAccumulator, coordinate_scale
+from .._checks import check_int
+from .driver import (DEFAULT_POOL_SIZE, check_query, check_rays,
                      compute_dtype, ray_table, trace)
 from .hits import Hits, smooth_hit
-from .sharding import dispatch
+from .dispatch import dispatch
 
-__all__ = ["closest_hit", "any_hit", "all_hits", "count_hits", "contains", "containment",
-           "Containment", "CONTAINS_DIRECTIONS"]
-
-# Directions of the containment rays: fixed (reproducible), far from the axes, the
-# diagonals and each other, so a point's three rays rarely meet special geometry at
-# once. The first is trimesh's default contains_points direction.
-CONTAINS_DIRECTIONS = np.array([
-    [0.4395064455, 0.617598629942, 0.652231566745],
-    [-0.7212152286, 0.1549738411, 0.6751329877],
-    [0.2213548910, -0.8713921517, 0.4379021563],
-])
-
+__all__ = ["closest_hit", "any_hit", "all_hits", "count_hits", "all_hits_of"]
 
 def _padded_rays(rays, size: int):
     """``rays`` followed by empty rays (``tmin > tmax``: they miss at once) up to ``size``."""
@@ -56,7 +43,8 @@ def _hits_of_rows(accel, rays, t_found, row, prim_of_row=None) -> Hits:
     t, u, v = smooth_hit(coords, origins, directions, hit.reshape(-1), t_found.reshape(-1))
     prim = accel.triangles.prim[safe].reshape(shape) if prim_of_row is None else prim_of_row
     geom, prim = accel.triangles.split_prim(jnp.where(hit, prim, -1))
-    return Hits(t=t.reshape(shape), prim=prim, u=u.reshape(shape), v=v.reshape(shape), geom=geom)
+    return Hits(t=t.reshape(shape), prim=prim, u=u.reshape(shape), v=v.reshape(shape), geom=geom,
+                row=jnp.where(hit, row, -1).astype(jnp.int32))
 
 
 @functools.partial(jax.jit, static_argnames=("kernel", "pool_size"))
@@ -70,7 +58,9 @@ def _any_hit(accel, rays, kernel: str, pool_size: int) -> jax.Array:
     return trace(accel, ray_table(accel, rays), AnyAccumulator(), kernel, pool_size)
 
 
-def _all_hits_impl(accel, rays, max_hits: int, kernel: str, pool_size: int) -> Hits:
+def all_hits_of(accel, rays, max_hits: int, kernel: str, pool_size: int) -> Hits:
+    """:func:`all_hits` inside a jitted program: ``accel`` a traversal view, ``rays``
+    checked, the static arguments validated."""
     table = ray_table(accel, rays)
     acc = KNearestAccumulator(max_hits, accel.triangles, coordinate_scale(accel, table.dtype))
     state = trace(accel, table, acc, kernel, pool_size)
@@ -80,13 +70,13 @@ def _all_hits_impl(accel, rays, max_hits: int, kernel: str, pool_size: int) -> H
     return Hits(*(jnp.take_along_axis(x, order, axis=-1) for x in hits))
 
 
-_all_hits = jax.jit(_all_hits_impl, static_argnames=("max_hits", "kernel", "pool_size"))
+_all_hits = jax.jit(all_hits_of, static_argnames=("max_hits", "kernel", "pool_size"))
 
 
 def _empty_hits(dtype, shape: tuple) -> Hits:
     return Hits(t=jnp.full(shape, jnp.inf, dtype), prim=jnp.full(shape, -1, jnp.int32),
                 u=jnp.zeros(shape, dtype), v=jnp.zeros(shape, dtype),
-                geom=jnp.full(shape, -1, jnp.int32))
+                geom=jnp.full(shape, -1, jnp.int32), row=jnp.full(shape, -1, jnp.int32))
 
 
 def closest_hit(accel: Any, rays: Any, kernel: str = "watertight", *,
@@ -163,7 +153,7 @@ def all_hits(accel: Any, rays: Any, max_hits: int = 8, kernel: str = "watertight
     """
     pool_size = check_query(accel, kernel, pool_size)
     rays = check_rays(rays)
-    max_hits = check_positive_int("max_hits", max_hits)
+    max_hits = check_int("max_hits", max_hits)
     if rays.count == 0:
         return _empty_hits(compute_dtype(accel, rays), (0, max_hits))
     return dispatch(_all_hits, accel, rays, pad=_padded_rays, max_hits=max_hits, kernel=kernel,
@@ -177,120 +167,3 @@ def count_hits(accel: Any, rays: Any, max_hits: int = 32, kernel: str = "waterti
     ``max_hits`` means "at least that many")."""
     return jnp.sum(all_hits(accel, rays, max_hits, kernel, pool_size=pool_size).hit, axis=-1,
                    dtype=jnp.int32)
-
-
-class Containment(NamedTuple):
-    """What :func:`containment` finds for each point.
-
-    Attributes:
-      inside: ``(N,)`` bool, as :func:`contains` answers.
-      undecided: ``(N,)`` bool: the rays' votes tied (or all three abstained), so
-        ``inside`` is a default (outside), not a decision; re-test such points another
-        way (the trimesh engine casts more rays).
-    """
-
-    inside: jax.Array
-    undecided: jax.Array
-
-
-def _containment(accel, points: jax.Array, max_hits: int, kernel: str, pool_size: int):
-    from . import proximity
-
-    normals = None
-    if isinstance(accel, proximity._WithNormals):
-        accel, normals = accel.accel, accel.normals
-    dtype = jnp.result_type(points.dtype, accel.triangles.coords.dtype)
-    points = jax.lax.stop_gradient(points).astype(dtype)
-    n = points.shape[0]
-    r = CONTAINS_DIRECTIONS.shape[0]
-    dirs = jnp.asarray(CONTAINS_DIRECTIONS / np.linalg.norm(CONTAINS_DIRECTIONS, axis=1,
-                                                            keepdims=True), dtype)
-    eps = float(np.finfo(dtype).eps)
-    # Rounding in the kernels is relative to the mesh's and this point's coordinates
-    # (a per-point scale: one far point must not widen every other point's tolerance).
-    own = jnp.max(jnp.abs(points), axis=1)
-    on_tol = DEDUP_ULPS * eps * (coordinate_scale(accel, dtype) + own)
-    origins = jnp.tile(points, (r, 1))  # ray j of point i is row j * n + i
-    directions = jnp.repeat(dirs, n, axis=0)
-    # tmin < 0 so that a point on the surface sees that surface at |t| <= on_tol,
-    # whatever the sign its rounding gives t.
-    rays = unchecked_rays(origins, directions, tmin=-jnp.tile(on_tol, r))
-    hits = _all_hits_impl(accel, rays, max_hits, kernel, pool_size)
-    t = hits.t.reshape(r, n, max_hits)
-    found = hits.hit.reshape(r, n, max_hits)
-    tol = on_tol[None, :, None]
-    on_surface = jnp.any(found & (jnp.abs(t) <= tol), axis=(0, 2))
-    crossings = jnp.sum(found & (t > tol), axis=-1)
-    saturated = jnp.sum(found, axis=-1) >= max_hits
-    odd = (crossings % 2 == 1) & ~saturated
-    even = (crossings % 2 == 0) & ~saturated
-    votes_in, votes_out = jnp.sum(odd, axis=0), jnp.sum(even, axis=0)
-    inside = on_surface | (votes_in > votes_out)
-    undecided = ~on_surface & (votes_in == votes_out)
-    if normals is not None:
-        # Within on_tol of the surface a ray's crossing there cannot be told from its
-        # origin's rounding: the side of the nearest feature decides instead (the
-        # signed distance, exact there), and only points within two ulps of their own
-        # coordinates count as on the surface. The point traversal prunes everything
-        # beyond on_tol at once, so points away from the surface cost a few steps.
-        sd = proximity.signed_distance_of(accel, normals, points, on_tol, pool_size)
-        near = sd < jnp.inf
-        inside = jnp.where(near, sd <= 2 * eps * own, inside)
-        undecided = undecided & ~near
-    return Containment(inside=inside, undecided=undecided)
-
-
-_containment_jit = jax.jit(_containment, static_argnames=("max_hits", "kernel", "pool_size"))
-
-
-def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
-                pool_size: int = DEFAULT_POOL_SIZE) -> Containment:
-    """:func:`contains` with the points whose vote tied reported as ``undecided``.
-
-    Arguments as in :func:`contains`. Returns :class:`Containment` with ``(N,)`` fields.
-    """
-    pool_size = check_query(accel, kernel, pool_size)
-    max_hits = check_positive_int("max_hits", max_hits)
-    points = as_points("points", points)
-    if points.shape[0] == 0:
-        return Containment(jnp.zeros((0,), bool), jnp.zeros((0,), bool))
-    if not isinstance(points, jax.core.Tracer):
-        points = jnp.asarray(points, jnp.result_type(float_dtype(points), accel.triangles.coords.dtype))
-    from . import proximity
-
-    if proximity.supports_points(accel):
-        accel = proximity.with_normals(accel)
-    return dispatch(_containment_jit, accel, points, max_hits=max_hits, kernel=kernel,
-                    pool_size=pool_size)
-
-
-def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
-             pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
-    """``(N,)`` bool: each of ``points`` ``(N, 3)`` lies inside the closed mesh.
-
-    Method: from each point, three rays in fixed, well-separated directions
-    (:data:`CONTAINS_DIRECTIONS`) count their distinct crossings with
-    :func:`all_hits` (an edge or vertex crossed counts once; a grazed silhouette edge
-    counts twice). Each ray votes inside on an odd count; the majority decides. One
-    ray through special geometry, or meeting a defect such as a small hole, is outvoted.
-    A cavity (an inner shell, e.g. from a boolean difference) is outside: its walls
-    add two crossings.
-
-    Points within ``32 eps`` times the coordinate scale (largest ``|coordinate|`` of
-    the mesh plus that of the point) of the surface, where a ray cannot tell a crossing
-    from its origin's rounding, are decided by the side of the nearest feature instead
-    (the sign of :func:`jaxcast.signed_distance`, on accelerators with a point
-    traversal: BVH, brute force), so the two agree there; points within two ulps of
-    their own largest coordinate of the surface count as on it and are inside: the
-    solid is closed. On the other accelerators such points are inside. A ray that fills all ``max_hits`` slots abstains; if all three abstain the
-    point is reported outside — raise ``max_hits`` for meshes with more than ~30 layers
-    (the trimesh engine does so automatically). Meshes that are not closed give
-    unspecified answers near their holes. :func:`containment` also reports which points
-    were undecided.
-
-    ``points`` outside ``jit`` must be finite ``(N, 3)`` (``ValueError`` naming
-    ``points`` otherwise); inside ``jit`` a NaN point is outside. Not differentiable
-    (the answer is discrete).
-    """
-    return containment(accel, points, max_hits=max_hits, kernel=kernel,
-                       pool_size=pool_size).inside

@@ -18,25 +18,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import kernels
+from .._checks import check_int
 from ..accel.base import is_accelerator, select_lanes
 from ..rays import EMPTY_TMAX, EMPTY_TMIN, Rays
 
-__all__ = ["DEFAULT_POOL_SIZE", "STEPS_PER_REFILL", "trace", "ray_table", "check_query",
-           "check_positive_int"]
+__all__ = ["DEFAULT_POOL_SIZE", "STEPS_PER_REFILL", "trace", "ray_table", "check_query"]
 
 DEFAULT_POOL_SIZE = 2048
 # Traversal steps between lane refills: a refill costs about a third of a step, and a
 # lane that finishes between refills idles for the remaining steps (measurements in
 # benchmarks/README.md).
 STEPS_PER_REFILL = 4
-
-
-def check_positive_int(name: str, value: Any) -> int:
-    """``value`` as an ``int`` >= 1, else ``ValueError`` naming ``name`` (``bool`` is
-    rejected)."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
 
 
 def check_query(accel: Any, kernel: str | None, pool_size: Any) -> int:
@@ -47,7 +39,7 @@ def check_query(accel: Any, kernel: str | None, pool_size: Any) -> int:
             f"got {type(accel).__name__}; build one with jc.BVH.build(mesh)")
     if kernel is not None:
         kernels.check_kernel(kernel)
-    return check_positive_int("pool_size", pool_size)
+    return check_int("pool_size", pool_size)
 
 
 def check_rays(rays: Any) -> Rays:

@@ -25,16 +25,16 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass
-from ..accel.bvh_device import morton30
-from ..geometry import float_dtype, is_concrete, welded_ids
+from ..accel.morton import morton30
+from ..geometry import float_dtype, is_concrete
 from ..rays import as_points
 from .accumulators import NearestPointAccumulator
 from .driver import DEFAULT_POOL_SIZE, check_query, trace
 from .._shapes import pad_rows, pad_rows_with_last
-from .sharding import _kept_while_alive, dispatch, is_traced
+from .dispatch import dispatch, is_traced, kept_while_alive, traversal_view
 
 __all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals",
-           "signed_distance_of", "supports_points", "with_normals"]
+           "signed_distance_of", "with_normals", "WithNormals"]
 
 
 class ClosestPoint(NamedTuple):
@@ -92,7 +92,7 @@ def _evaluate(accel, points, row):
     ``points`` and the triangles' coordinates."""
     hit = row >= 0
     safe = jnp.where(hit, row, 0)
-    coords = accel.triangles.coords.astype(points.dtype)
+    coords = accel.point_triangles.coords.astype(points.dtype)
     still = jax.lax.stop_gradient(points)
     lanes = kernels.PointLanes(px=still[:, 0], py=still[:, 1], pz=still[:, 2],
                                max_d2=jnp.zeros_like(still[:, 0]))
@@ -115,7 +115,7 @@ def _closest_point_impl(accel, batch, pool_size: int) -> ClosestPoint:
     return ClosestPoint(
         point=jnp.where(hit[:, None], points + e["r"], inf),
         distance=jnp.where(hit, e["d"], inf),
-        prim=jnp.where(hit, accel.triangles.prim[e["safe"]], -1),
+        prim=jnp.where(hit, accel.point_triangles.prim[e["safe"]], -1),
         u=jnp.where(hit, e["u"], 0), v=jnp.where(hit, e["v"], 0))
 
 
@@ -123,7 +123,7 @@ _closest_point = jax.jit(_closest_point_impl, static_argnames=("pool_size",))
 
 
 @pytree_dataclass
-class _WithNormals:
+class WithNormals:
     """A traversal view and its per-row feature pseudonormals, dispatched as one."""
 
     accel: Any
@@ -144,7 +144,7 @@ def signed_distance_of(accel, normals, points, max_distance, pool_size: int) -> 
     in the compute dtype."""
     _, row = _nearest_rows(accel, points, max_distance, pool_size)
     e = _evaluate(accel, points, row)
-    n = jax.lax.stop_gradient(normals).astype(points.dtype)[e["safe"]].reshape(-1, 7, 3)
+    n = jax.lax.stop_gradient(normals).astype(points.dtype)[e["safe"]].reshape(-1, kernels.FEATURE_COUNT, 3)
     pick = jnp.take_along_axis(n, e["feature"][:, None, None], axis=1)[:, 0]
     # The sign from traversal's own q - p (relative to the point, exact to rounding).
     side = -jnp.sum(jax.lax.stop_gradient(e["r_found"]) * pick, axis=-1)
@@ -153,20 +153,6 @@ def signed_distance_of(accel, normals, points, max_distance, pool_size: int) -> 
 
 
 _signed_distance = jax.jit(_signed_distance_impl, static_argnames=("pool_size",))
-
-
-def _vertex_ids(accel) -> np.ndarray:
-    """``(F, 3)`` vertex ids of each triangle-table row: vertices at the same position
-    are one vertex (from the coordinates when concrete, else from the face indices)."""
-    coords = accel.triangles.coords
-    if is_concrete(coords) and not is_traced(coords):
-        return welded_ids(np.asarray(coords)).astype(np.int32)
-    faces = getattr(accel, "faces", None)
-    if faces is None or not is_concrete(faces) or is_traced(faces):
-        raise ValueError(
-            "signed_distance needs the accelerator's topology: pass a concrete accelerator "
-            "(or refit one that is concrete, closing over it in jit)")
-    return np.asarray(faces, np.int32)
 
 
 def _edge_ids(vid: np.ndarray) -> np.ndarray:
@@ -206,16 +192,9 @@ def _normals_from(coords: jax.Array, vid: np.ndarray, eid: np.ndarray) -> jax.Ar
 _NORMALS: dict[int, Any] = {}
 
 
-def supports_points(accel: Any) -> bool:
-    """``accel`` has a point traversal (see :data:`jaxcast.accel.base.POINT_ACCELERATORS`)."""
-    return hasattr(accel, "point_traversal_step")
-
-
-def with_normals(accel: Any) -> _WithNormals:
+def with_normals(accel: Any) -> WithNormals:
     """``accel``'s traversal view with its feature pseudonormals, for :func:`dispatch`."""
-    from .sharding import traversal_view
-
-    return _WithNormals(traversal_view(accel), feature_normals(accel))
+    return WithNormals(traversal_view(accel), feature_normals(accel))
 
 
 def feature_normals(accel: Any) -> jax.Array:
@@ -223,12 +202,12 @@ def feature_normals(accel: Any) -> jax.Array:
     0-2, vertices 0-2), as :func:`signed_distance` uses them; kept while a concrete
     accelerator lives."""
     def make():
-        vid = _vertex_ids(accel)
-        return _normals_from(jax.lax.stop_gradient(accel.triangles.coords), vid, _edge_ids(vid))
+        vid = accel.row_vertex_ids()
+        return _normals_from(jax.lax.stop_gradient(accel.point_triangles.coords), vid, _edge_ids(vid))
 
-    if is_traced(accel.triangles.coords):
+    if is_traced(accel.point_triangles.coords):
         return make()
-    return _kept_while_alive(_NORMALS, accel, ("normals", id(accel)), make)
+    return kept_while_alive(_NORMALS, accel, ("normals", id(accel)), make)
 
 
 
@@ -241,7 +220,6 @@ def _padded_points(batch, size: int):
 
 def _check_point_query(accel, points, max_distance, pool_size):
     pool_size = check_query(accel, None, pool_size)
-    accel.point_traversal()  # ValueError for structures without one
     points = as_points("points", points)
     n = points.shape[0]
     if not isinstance(max_distance, jax.Array) or (is_concrete(max_distance) and np.size(max_distance) == 1):
@@ -270,7 +248,7 @@ def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     """The closest point of the mesh to each of ``points``.
 
     Args:
-      accel: a :class:`jaxcast.BVH` or :class:`jaxcast.BruteForce`.
+      accel: an accelerator (:class:`jaxcast.BVH`, :class:`jaxcast.BruteForce`, ...).
       points: ``(N, 3)`` query points (``N = 0`` gives empty fields).
       max_distance: look no farther (scalar or ``(N,)``, ``>= 0``); points with
         nothing within it get ``prim = -1``, ``distance = point = inf``.
