@@ -15,10 +15,10 @@ from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containme
                     count_hits)
 from .query import ClosestPoint, closest_point, distance, signed_distance
 from .rays import Camera, Rays, unchecked_rays
-from .normals import hit_normals, shading_normals
+from .query.normals import hit_normals, shading_normals
 from .sensors import Lidar, LidarScan, intensity, point_cloud, range_image, scan
-from .relative import Frame
-from .spawn import spawn
+from .geometry import Frame
+from .query.spawn import spawn
 from .renderer import Material, PointLight, Scene, render
 
 __version__ = "0.1.0"

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import pytree_dataclass, replace, static_field, unchecked
-from .geometry import float_dtype, is_concrete
+from ._checks import check_int
+from .geometry import float_dtype, is_concrete, normalized
 
 __all__ = ["Rays", "Camera", "unchecked_rays", "as_points", "EMPTY_TMIN", "EMPTY_TMAX", "RIGID_TOLERANCE"]
 
@@ -192,12 +193,6 @@ class Rays:
         return self.origins + t[:, None] * self.directions
 
 
-def _check_size(name: str, size: Any) -> int:
-    if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or size < 1:
-        raise ValueError(f"{name} must be a positive integer, got {size!r}")
-    return int(size)
-
-
 def _concrete_matrix(name: str, x: Any, shape: tuple) -> Any:
     """``x`` shape-checked as ``shape``; returns its float64 values when concrete, else
     ``None`` (traced: nothing more can be checked)."""
@@ -238,10 +233,6 @@ def _check_extrinsic(extrinsic: Any) -> None:
         raise ValueError(
             "extrinsic must be a rigid transform [[R, t], [0, 0, 0, 1]] with R a rotation "
             f"(orthonormal, det +1; |R^T R - I| = {error:.2g}), got {e.tolist()}")
-
-
-def _unit(v: jax.Array) -> jax.Array:
-    return v / jnp.linalg.norm(v)
 
 
 @pytree_dataclass
@@ -293,7 +284,7 @@ class Camera:
         direction, ``fov_deg`` outside (0, 180), image sizes below 1. Traced values are
         not: there ``eye == target`` or a parallel ``up`` give NaN rays, which miss.
         """
-        width, height = _check_size("width", width), _check_size("height", height)
+        width, height = check_int("width", width), check_int("height", height)
         if is_concrete(fov_deg):
             try:
                 fov = float(fov_deg)
@@ -323,8 +314,8 @@ class Camera:
         eye = jnp.asarray(eye, dtype)
         target = jnp.asarray(target, dtype)
         up = jnp.asarray(up, dtype)
-        backward = _unit(eye - target)
-        right = _unit(jnp.cross(up, backward))
+        backward = normalized(eye - target)
+        right = normalized(jnp.cross(up, backward))
         true_up = jnp.cross(backward, right)
         rotation = jnp.stack([right, -true_up, -backward], axis=1)
         focal = (height / 2) / jnp.tan(jnp.deg2rad(jnp.asarray(fov_deg, dtype)) / 2)
@@ -353,7 +344,7 @@ class Camera:
         (0, 0, 1); ``extrinsic`` not 4x4, non-finite or not rigid (``R^T R = I`` within
         :data:`RIGID_TOLERANCE`, ``det R = +1``, last row (0, 0, 0, 1)); sizes below 1.
         """
-        width, height = _check_size("width", width), _check_size("height", height)
+        width, height = check_int("width", width), check_int("height", height)
         _check_intrinsics(K)
         _check_extrinsic(extrinsic)
         dtype = float_dtype(*(x if hasattr(x, "dtype") else np.asarray(x) for x in (K, extrinsic)))

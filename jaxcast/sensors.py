@@ -27,9 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import check_int
 from ._pytree import pytree_dataclass, replace, static_field
 from .geometry import float_dtype, is_concrete
-from .normals import face_rows, hit_normals
+from .query.normals import hit_normals
 from .query import Hits, closest_hit
 from .rays import RIGID_TOLERANCE, Rays, unchecked_rays
 
@@ -122,9 +123,7 @@ class Lidar:
         negative ``min_range``, a non-finite ``position`` or a ``rotation`` that is not
         a rotation. ``position`` and ``rotation`` may be traced.
         """
-        if isinstance(azimuth_count, bool) or not isinstance(azimuth_count, (int, np.integer)) \
-                or azimuth_count < 1:
-            raise ValueError(f"azimuth_count must be a positive integer, got {azimuth_count!r}")
+        check_int("azimuth_count", azimuth_count)
         if not is_concrete(elevations_deg):
             raise ValueError("elevations_deg must be concrete (it fixes the beam layout)")
         el = np.asarray(elevations_deg, np.float64).reshape(-1) if np.ndim(elevations_deg) <= 1 else None
@@ -220,8 +219,7 @@ class LidarScan(NamedTuple):
         return jnp.isfinite(self.range)
 
 
-def intensity(accel: Any, lidar: Lidar, hits: Hits, albedo: Any = 1.0,
-              rows: jax.Array | None = None) -> jax.Array:
+def intensity(accel: Any, lidar: Lidar, hits: Hits, albedo: Any = 1.0) -> jax.Array:
     """``(N,)`` Lambertian return intensity ``albedo * |cos(incidence)| / range**2``.
 
     ``incidence`` is the angle between the beam and the hit face's geometric normal
@@ -230,7 +228,7 @@ def intensity(accel: Any, lidar: Lidar, hits: Hits, albedo: Any = 1.0,
     of the list the accelerator was built from (indexed by ``hits.geom``). 0 where a
     beam missed. Units are relative: multiply by the sensor's gain for counts.
     """
-    n = hit_normals(accel, hits, rows)
+    n = hit_normals(accel, hits)
     d = lidar.world_directions().astype(n.dtype)
     cos = jnp.abs(jnp.sum(n * d, axis=-1))
     albedo = jnp.asarray(albedo, n.dtype)
@@ -287,7 +285,7 @@ def scan(accel: Any, lidar: Lidar, key: Any = None, *, range_noise: Any = 0.0,
         value = jnp.maximum(jnp.where(hit, value, 0) + noise, 0)
     if drops:
         hit = hit & ~jax.random.bernoulli(k_drop, jnp.asarray(dropout, value.dtype), hit.shape)
-    power = intensity(accel, lidar, hits, albedo, face_rows(accel))
+    power = intensity(accel, lidar, hits, albedo)
     return LidarScan(range=jnp.where(hit, value, jnp.inf), intensity=jnp.where(hit, power, 0),
                      hits=hits)
 

@@ -4,16 +4,19 @@
 module                 concern
 =====================  ==============================================================
 ``driver``             the lane-pool ``while_loop`` every query runs through; checks
-``accumulators``       what each query keeps per lane (closest, any, k nearest)
-``hits``               :class:`Hits` and the smooth re-evaluation of hit attributes
-``sharding``           traversal views, per-device dispatch of sharded batches
+``accumulators``       the Accumulator protocol; what each query keeps per lane
+``hits``               :class:`Hits`, :func:`hit_faces` and the smooth re-evaluation
+``dispatch``           traversal views, per-device dispatch of sharded batches
 ``casting``            the public ray queries
 ``proximity``          the public point queries (closest point, signed distance)
+``containment``        inside/outside of points (parity rays, nearest feature's side)
+``normals``            geometric and interpolated normals at hits
+``spawn``              secondary rays off the surface
 =====================  ==============================================================
 """
 
-from .casting import (CONTAINS_DIRECTIONS, Containment, all_hits, any_hit, closest_hit,
-                      containment, contains, count_hits)
+from .casting import all_hits, any_hit, closest_hit, count_hits
+from .containment import CONTAINS_DIRECTIONS, Containment, containment, contains
 from .driver import DEFAULT_POOL_SIZE
 from .proximity import ClosestPoint, closest_point, distance, signed_distance
 from .hits import Hits

@@ -17,8 +17,9 @@ import jax
 import numpy as np
 
 from .._shapes import batch_bucket, pad_rows_with_last
+from ..accel.base import Accelerator
 
-__all__ = ["dispatch", "traversal_view", "is_traced"]
+__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive"]
 
 
 def _batch_sharding(batch: Any):
@@ -54,7 +55,7 @@ def is_traced(tree: Any) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(tree))
 
 
-def _kept_while_alive(cache: dict, accel: Any, key: Any, make) -> Any:
+def kept_while_alive(cache: dict, accel: Any, key: Any, make) -> Any:
     """``make()``, computed once per ``key`` and kept until ``accel`` is collected."""
     value = cache.get(key)
     if value is None:
@@ -74,8 +75,6 @@ def traversal_view(accel: Any) -> Any:
     Views of concrete accelerators are kept while the accelerator lives, so repeated
     queries do not pay for the padding copy again.
     """
-    from ..accel.base import Accelerator
-
     if type(accel).traversal_view is Accelerator.traversal_view:
         return accel  # the default view is the accelerator itself: nothing to keep
     make = accel.traversal_view
@@ -88,7 +87,7 @@ def traversal_view(accel: Any) -> Any:
         with jax.ensure_compile_time_eval():
             return make()
 
-    return _kept_while_alive(_VIEWS, accel, id(accel), concrete_view)
+    return kept_while_alive(_VIEWS, accel, id(accel), concrete_view)
 
 
 def _edge_padded(batch: Any, size: int) -> Any:
@@ -151,7 +150,7 @@ def _replicated(accel: Any, view: Any, mesh: Any) -> Any:
     put = functools.partial(_placed, sharding=sharding, mesh=mesh)
     if is_traced(view):
         return jax.tree_util.tree_map(put, view)
-    return _kept_while_alive(_REPLICAS, accel, (id(accel), mesh),
+    return kept_while_alive(_REPLICAS, accel, (id(accel), mesh),
                              lambda: jax.tree_util.tree_map(put, view))
 
 

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Hits", "smooth_hit"]
+__all__ = ["Hits", "smooth_hit", "hit_faces"]
 
 
 class Hits(NamedTuple):
@@ -27,6 +27,10 @@ class Hits(NamedTuple):
         0 for a miss.
       geom: ``(N,)`` int32 index of the hit mesh in the list the structure was built
         from (0 for a single mesh); ``-1`` for a miss.
+      row: ``(N,)`` int32 row of the triangle table (``accel.triangles``) of the
+        structure that found the hit, in that structure's own order; ``-1`` for a
+        miss. :func:`hit_faces` reads the hit face's vertices by it; it means nothing
+        to another structure.
     """
 
     t: jax.Array
@@ -34,11 +38,20 @@ class Hits(NamedTuple):
     u: jax.Array
     v: jax.Array
     geom: jax.Array
+    row: jax.Array
 
     @property
     def hit(self) -> jax.Array:
         """``(N,)`` bool: the ray hit something."""
         return self.prim >= 0
+
+
+def hit_faces(accel, hits: Hits) -> jax.Array:
+    """``hits.row.shape + (9,)`` coordinates ``v0 v1 v2`` of each hit's input face, read
+    by the row traversal found (:meth:`~jaxcast.accel.base.Accelerator.face_coords`),
+    differentiable in the vertices through ``refit``; the first row's where a ray
+    missed. ``accel`` must be the structure (or its refit) that produced ``hits``."""
+    return accel.face_coords(jnp.where(hits.row >= 0, hits.row, 0))
 
 
 def smooth_hit(coords: jax.Array, origins: jax.Array, directions: jax.Array, hit: jax.Array,

@@ -14,11 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .accel.base import is_accelerator
-from .geometry import Mesh, as_one_mesh
-from .query import Hits
+from ..accel.base import is_accelerator
+from ..geometry import Mesh, as_one_mesh, is_concrete, normalized
+from .hits import Hits, hit_faces
 
-__all__ = ["hit_normals", "shading_normals", "face_rows"]
+__all__ = ["hit_normals", "shading_normals"]
 
 
 def _check(accel: Any, hits: Any) -> None:
@@ -28,51 +28,25 @@ def _check(accel: Any, hits: Any) -> None:
         raise ValueError(f"hits must be a jaxcast.Hits, got {type(hits).__name__}")
 
 
-def _face_count(accel: Any) -> int:
-    count = int(accel.triangles.prim.shape[0])
-    info = getattr(accel, "info", None)
-    if info is not None:  # a BSP may hold fewer fragments than input faces
-        count = max(count, int(dict(info.details).get("inputs", 0)))
-    return count
-
-
-def face_rows(accel: Any) -> jax.Array:
-    """``(F,)`` int32: the row of ``accel.triangles`` holding each face of the (concatenated)
-    input mesh. For a :class:`~jaxcast.BSP`, whose fragments share their input face, one
-    of that face's fragments (they lie in its plane)."""
-    prim = accel.triangles.prim
-    count = _face_count(accel)
-    rows = jnp.arange(prim.shape[0], dtype=jnp.int32)
-    # Rows of padding (prim = -1) are dropped.
-    return jnp.zeros((count,), jnp.int32).at[prim].set(rows, mode="drop")
-
-
-def _unit(v: jax.Array) -> jax.Array:
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    return v * jax.lax.rsqrt(jnp.maximum(sq, jnp.finfo(v.dtype).tiny))
-
-
-def hit_normals(accel: Any, hits: Hits, rows: jax.Array | None = None) -> jax.Array:
+def hit_normals(accel: Any, hits: Hits) -> jax.Array:
     """Unit geometric normal ``(v1 - v0) x (v2 - v0)`` of each hit face, ``(..., 3)``
     like ``hits.t``; 0 where a ray missed.
 
     The orientation follows the face's winding (outward for a consistently wound closed
     mesh), not the ray: flip with ``-sign(n . d)`` for a normal facing the viewer.
-    Differentiable in the vertex positions (through ``refit``). ``rows``: a precomputed
-    :func:`face_rows` (saves an ``O(F)`` scatter per call).
+    Differentiable in the vertex positions (through ``refit``). ``accel`` is the
+    structure that produced ``hits`` (or its refit).
     """
     _check(accel, hits)
-    return _hit_normals(accel, hits, face_rows(accel) if rows is None else rows)
+    return _hit_normals(accel, hits)
 
 
 @jax.jit
-def _hit_normals(accel: Any, hits: Hits, rows: jax.Array) -> jax.Array:
-    hit = hits.prim >= 0
-    face = accel.triangles.global_prim(hits.geom, hits.prim)
-    coords = accel.triangles.coords[rows[jnp.where(hit, face, 0)]]
+def _hit_normals(accel: Any, hits: Hits) -> jax.Array:
+    coords = hit_faces(accel, hits)
     v0, v1, v2 = coords[..., 0:3], coords[..., 3:6], coords[..., 6:9]
-    n = _unit(jnp.cross(v1 - v0, v2 - v0))
-    return jnp.where(hit[..., None], n, 0)
+    n = normalized(jnp.cross(v1 - v0, v2 - v0))
+    return jnp.where(hits.hit[..., None], n, 0)
 
 
 def corner_normals(meshes: Any) -> jax.Array | None:
@@ -91,7 +65,7 @@ def corner_normals(meshes: Any) -> jax.Array | None:
             parts.append(jnp.asarray(m.vertex_normals)[faces])
         else:
             v = jnp.asarray(m.vertices)[faces]
-            n = _unit(jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]))
+            n = normalized(jnp.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]))
             parts.append(jnp.repeat(n[:, None], 3, axis=1))
     dtype = jnp.result_type(*parts)
     return jnp.concatenate([p.astype(dtype) for p in parts])
@@ -104,7 +78,7 @@ def interpolate_corners(corners: jax.Array, hits: Hits, face: jax.Array) -> jax.
     c = corners[jnp.where(hit, face, 0)]
     u = hits.u.astype(c.dtype)[..., None]
     v = hits.v.astype(c.dtype)[..., None]
-    n = _unit((1 - u - v) * c[..., 0, :] + u * c[..., 1, :] + v * c[..., 2, :])
+    n = normalized((1 - u - v) * c[..., 0, :] + u * c[..., 1, :] + v * c[..., 2, :])
     return jnp.where(hit[..., None], n, 0)
 
 
@@ -123,16 +97,18 @@ def shading_normals(accel: Any, hits: Hits, meshes: Any) -> jax.Array:
     corners = corner_normals(meshes)
     if corners is None:
         return hit_normals(accel, hits)
+    offsets = accel.triangles.geom_offsets
+    prim = accel.triangles.prim
     faces = sum(m.num_faces for m in meshes)
-    if _face_count(accel) < faces or (accel.triangles.geom_offsets is not None
-                                         and accel.triangles.geom_offsets.shape[0] != len(meshes) + 1):
+    if ((offsets is not None and offsets.shape[0] != len(meshes) + 1)
+            or (is_concrete(prim) and prim.shape[0] and int(jnp.max(prim)) >= faces)):
         raise ValueError("meshes must be the mesh or the list the accelerator was built from")
     has = jnp.asarray([m.vertex_normals is not None for m in meshes])
-    return _shading_normals(accel, hits, corners, has, face_rows(accel))
+    return _shading_normals(accel, hits, corners, has)
 
 
 @jax.jit
-def _shading_normals(accel, hits, corners, has, rows):
+def _shading_normals(accel, hits, corners, has):
     smooth = interpolate_corners(corners, hits, accel.triangles.global_prim(hits.geom, hits.prim))
-    flat = _hit_normals(accel, hits, rows)
+    flat = _hit_normals(accel, hits)
     return jnp.where(has[jnp.maximum(hits.geom, 0)][..., None], smooth, flat)

@@ -58,10 +58,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .accel.base import is_accelerator
-from .geometry import face_normal, unit_normal
-from .query import Hits
-from .rays import EMPTY_TMAX, EMPTY_TMIN, Rays, unchecked_rays
+from ..accel.base import is_accelerator
+from ..geometry import face_normal, unit_normal
+from .hits import Hits, hit_faces
+from ..rays import EMPTY_TMAX, EMPTY_TMIN, Rays, unchecked_rays
 
 __all__ = ["spawn", "SPAWN_ULPS"]
 
@@ -78,7 +78,7 @@ def _check(rays: Any, hits: Any, directions: Any, accel: Any, tmax: Any):
     if not isinstance(hits, Hits):
         raise ValueError(f"hits must be a jaxcast.Hits (from closest_hit), got {type(hits).__name__}")
     n = rays.count
-    for name in ("t", "prim", "u", "v", "geom"):
+    for name in Hits._fields:
         shape = tuple(getattr(hits, name).shape)
         if shape != (n,):
             raise ValueError(
@@ -134,16 +134,6 @@ def _step_away(x: jax.Array, direction: jax.Array) -> jax.Array:
     return jnp.where(direction > 0, up, jnp.where(direction < 0, down, x))
 
 
-def _rows_of(prim_table: jax.Array, prim: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Row of the triangle table holding input face ``prim`` (``(N,)`` each), and
-    whether it was found."""
-    order = jnp.argsort(prim_table)
-    sorted_prim = prim_table[order]
-    pos = jnp.clip(jnp.searchsorted(sorted_prim, prim), 0, prim_table.shape[0] - 1)
-    row = order[pos]
-    return row, prim_table[row] == prim
-
-
 def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.Array) -> Rays:
     coords_dtype = accel.triangles.coords.dtype if accel is not None else rays.origins.dtype
     dtype = jnp.result_type(rays.origins.dtype, coords_dtype)
@@ -169,10 +159,8 @@ def _spawn_impl(accel, rays: Rays, hits: Hits, directions: jax.Array, tmax: jax.
         moved = jax.lax.stop_gradient(p) + (jax.lax.stop_gradient(err_ray) / w_len)[:, None] * w_sg
         push = w_sg
     else:
-        face = accel.triangles.global_prim(hits.geom, hits.prim)
-        row, found = _rows_of(accel.triangles.prim, jnp.where(hit, face, 0))
-        hit = hit & found
-        tri = accel.face_coords(jnp.where(hit, row, 0)).astype(dtype)
+        hit = hit & (hits.row >= 0)
+        tri = hit_faces(accel, hits).astype(dtype)
         v0, v1, v2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
         p = (1 - u - v)[:, None] * v0 + u[:, None] * v1 + v[:, None] * v2
         p_sg = jax.lax.stop_gradient(p)

@@ -317,8 +317,7 @@ def shadow_samples(scene, cam: Camera, light_index: int, key: jax.Array, n: int)
                           tmin=1 + SHADOW_SKIP)
     hits = closest_hit(fixed(scene.bvh), rays, scene.kernel)
     hit = hits.prim >= 0
-    face = jnp.where(hit, scene.bvh.triangles.global_prim(hits.geom, hits.prim), 0)
-    receiver = coords.reshape(-1, 3, 3)[scene.face_row[face]]
+    receiver = coords.reshape(-1, 3, 3)[jnp.where(hit, hits.row, 0)]
 
     def image_point(lam_, e0_, e1_, light_, receiver_, cam_):
         through = e0_ + lam_[:, None] * (e1_ - e0_)

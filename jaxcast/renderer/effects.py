@@ -77,11 +77,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..query import Hits, closest_hit, any_hit
-from ..query.sharding import is_traced
+from ..query.hits import hit_faces
+from ..query.dispatch import is_traced
 from ..rays import Camera, Rays
-from ..normals import interpolate_corners
-from ..spawn import spawn
-from ..accel.base import check_int
+from ..query.normals import interpolate_corners
+from ..query.spawn import spawn
+from .._checks import check_int
+from ..geometry import normalized
 from .boundary import (BoundarySamples, boundary_term, primary_samples, shadow_samples, side_rays,
                        terminator_samples)
 from .scene import Scene
@@ -197,21 +199,15 @@ class _Recorder:
 
 # --- passes (each jitted on its own so that an eager render compiles small programs and
 # can be timed per effect; under an outer jit they simply inline) ----------------------
-def _safe_normalize(v: jax.Array) -> jax.Array:
-    # sqrt of a clamped square: no NaN gradient for zero-area triangles.
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    return v * jax.lax.rsqrt(jnp.maximum(sq, jnp.finfo(v.dtype).tiny))
-
-
 @jax.jit
 def _surface(scene: Scene, rays: Rays, hits: Hits) -> Surface:
     hit = hits.prim >= 0
     face = jnp.where(hit, scene.bvh.triangles.global_prim(hits.geom, hits.prim), 0)
-    coords = scene.bvh.triangles.coords[scene.face_row[face]]
+    coords = hit_faces(scene.bvh, hits)
     dtype = jnp.result_type(coords.dtype, rays.origins.dtype)
     coords = coords.astype(dtype)
     v0, v1, v2 = coords[:, 0:3], coords[:, 3:6], coords[:, 6:9]
-    n = _safe_normalize(jnp.cross(v1 - v0, v2 - v0))
+    n = normalized(jnp.cross(v1 - v0, v2 - v0))
     d = rays.directions.astype(dtype)
     n = jnp.where(jnp.sum(n * d, axis=-1, keepdims=True) > 0, -n, n)  # two-sided
     if scene.corner_normals is not None:
@@ -257,7 +253,7 @@ def _frames(n: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Two unit tangents completing ``n`` ``(K, 3)`` to an orthonormal frame."""
     helper = jnp.where((jnp.abs(n[:, 0]) < 0.9)[:, None], jnp.asarray([1.0, 0, 0], n.dtype),
                        jnp.asarray([0, 1.0, 0], n.dtype))
-    t = _safe_normalize(jnp.cross(helper, n))
+    t = normalized(jnp.cross(helper, n))
     return t, jnp.cross(n, t)
 
 
@@ -403,9 +399,8 @@ def render_rays(scene: Scene, rays: Rays, *, profile: bool = False,
     _check_scene(scene)
     if not isinstance(rays, Rays):
         raise ValueError(f"rays must be a jaxcast.Rays, got {type(rays).__name__}")
-    if mirror_capacity is not None and (isinstance(mirror_capacity, bool) or not isinstance(
-            mirror_capacity, (int, np.integer)) or mirror_capacity < 1):
-        raise ValueError(f"mirror_capacity must be None or a positive integer, got {mirror_capacity!r}")
+    if mirror_capacity is not None:
+        check_int("mirror_capacity", mirror_capacity)
     rec = _Recorder(profile)
     out: list = []
     with rec.timed("primary", out):
@@ -543,6 +538,23 @@ def _boundary(scene: Scene, cam: Camera, key: jax.Array, edge_samples: int,
     return term, sum(stats.rays.values()) + from_lights, sum(stats.slots.values()) + from_lights
 
 
+def _check_render(scene: Any, cam: Any, spp: Any, key: Any, edge_samples: Any) -> tuple[int, int]:
+    """:func:`render`'s argument checks; returns ``(spp, edge_samples)``."""
+    _check_scene(scene)
+    if not isinstance(cam, Camera):
+        raise ValueError(f"cam must be a jaxcast.Camera, got {type(cam).__name__}")
+    check_int("cam.width", cam.width)
+    check_int("cam.height", cam.height)
+    k = _concrete(cam.K)
+    if k is not None and (k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] == 0
+                          or k[1, 1] == 0):
+        raise ValueError(f"cam.K must be a finite 3x3 matrix with non-zero focal lengths, got {k.tolist()}")
+    spp = check_int("spp", spp, 1)
+    edge_samples = check_int("edge_samples", edge_samples, 0)
+    _check_key(key, spp, edge_samples)
+    return spp, edge_samples
+
+
 def render(scene: Scene, cam: Camera, *, spp: int = 1, key: Any = None, edge_samples: int = 0,
            profile: bool = False, mirror_capacity: int | None = None) -> RenderResult:
     """Render ``scene`` through camera ``cam`` (``H = cam.height``, ``W = cam.width``).
@@ -585,20 +597,7 @@ def render(scene: Scene, cam: Camera, *, spp: int = 1, key: Any = None, edge_sam
     180) and bad intrinsics are rejected by :meth:`jaxcast.Camera.look_at` and
     :meth:`jaxcast.Camera.from_intrinsics`; ``render`` re-checks a camera built otherwise).
     """
-    _check_scene(scene)
-    if not isinstance(cam, Camera):
-        raise ValueError(f"cam must be a jaxcast.Camera, got {type(cam).__name__}")
-    for name in ("width", "height"):
-        size = getattr(cam, name)
-        if not isinstance(size, (int, np.integer)) or size < 1:
-            raise ValueError(f"cam.{name} must be a positive integer, got {size!r}")
-    k = _concrete(cam.K)
-    if k is not None and (k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] == 0
-                          or k[1, 1] == 0):
-        raise ValueError(f"cam.K must be a finite 3x3 matrix with non-zero focal lengths, got {k.tolist()}")
-    spp = check_int("spp", spp, 1)
-    edge_samples = check_int("edge_samples", edge_samples, 0)
-    _check_key(key, spp, edge_samples)
+    spp, edge_samples = _check_render(scene, cam, spp, key, edge_samples)
     h, w = cam.height, cam.width
     if key is None:
         color, depth, normal, albedo, stats = render_rays(
@@ -611,7 +610,7 @@ def render(scene: Scene, cam: Camera, *, spp: int = 1, key: Any = None, edge_sam
         color, albedo = color / spp, albedo / spp
         alpha = count.astype(color.dtype) / spp
         depth = jnp.where(count > 0, depth / jnp.maximum(count, 1), jnp.inf)
-        normal = _safe_normalize(normal)
+        normal = normalized(normal)
     if edge_samples:
         out: list = []
         rec = _Recorder(profile)

@@ -17,7 +17,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ..accel.bsp import BSP, _painter_order
+from ..accel.bsp import BSP, painter_order_unchecked
 from ..rays import Camera
 
 __all__ = ["render_painter", "rasterize_in_order"]
@@ -60,7 +60,7 @@ def rasterize_in_order(triangles: jax.Array, labels: jax.Array, order: jax.Array
 
 @functools.partial(jax.jit, static_argnames=("cull_backfaces",))
 def _render(tree: BSP, camera: Camera, cull_backfaces: bool) -> jax.Array:
-    order = _painter_order(tree, camera.eye.astype(tree.fragments.dtype), cull_backfaces)
+    order = painter_order_unchecked(tree, camera.eye.astype(tree.fragments.dtype), cull_backfaces)
     return rasterize_in_order(tree.fragments, tree.source, order, camera)
 
 

@@ -29,7 +29,7 @@ from ..kernels import check_kernel
 from .._pytree import pytree_dataclass, replace, static_field
 from ..accel.bvh import BVH
 from ..geometry import Mesh, float_dtype, welded_ids
-from ..normals import corner_normals
+from ..query.normals import corner_normals
 from .edges import EdgeShading, EdgeTable, crossing_pairs, edge_shading, edge_table
 
 __all__ = ["Material", "PointLight", "Scene", "DEFAULT_BACKGROUND", "DEFAULT_ALBEDO"]
@@ -196,8 +196,7 @@ class Scene:
     ``max_bounces`` / ``ao_distance``.
 
     Attributes (pytree leaves): ``bvh`` (one tree over all meshes; a hit's ``geom`` is
-    its mesh, hence its material), ``face_row`` ``(F,)`` int32 the row in
-    ``bvh.triangles`` of each face of the meshes' concatenation, ``edges`` (the
+    its mesh, hence its material), ``edges`` (the
     :class:`~jaxcast.renderer.edges.EdgeTable` of the triangle rows), ``edge_shading``
     (:class:`~jaxcast.renderer.edges.EdgeShading`: where the shading jumps across them)
     and
@@ -212,7 +211,6 @@ class Scene:
     """
 
     bvh: BVH
-    face_row: jax.Array
     edges: EdgeTable
     edge_shading: EdgeShading
     crossing_pairs: jax.Array
@@ -251,8 +249,6 @@ class Scene:
         # One tree over all meshes; hits report which mesh (= which material).
         combined = Mesh.concatenate(meshes)
         bvh = BVH.build(meshes, leaf_size=leaf_size)
-        face_row = np.empty(combined.num_faces, np.int32)
-        face_row[np.asarray(bvh.triangles.prim)] = np.arange(combined.num_faces, dtype=np.int32)
 
         lo, hi = combined.bounds()
         if ao_distance is None:
@@ -275,7 +271,7 @@ class Scene:
             None if corners is None else np.asarray(corners)[row_face],
             np.asarray([m.vertex_normals is not None for m in meshes])[mesh_of_face[row_face]])
         for k, v in dict(
-            bvh=bvh, face_row=jnp.asarray(face_row), edges=EdgeTable(*map(jnp.asarray, table)),
+            bvh=bvh, edges=EdgeTable(*map(jnp.asarray, table)),
             edge_shading=EdgeShading(*map(jnp.asarray, shading)),
             crossing_pairs=jnp.asarray(crossing_pairs(coords, vid)),
             corner_normals=corners,
