@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["SMALLEST_TABLE", "batch_bucket", "bucket", "table_bucket", "stack_bucket",
+__all__ = ["SMALLEST_TABLE", "batch_bucket", "chunk_rows", "bucket", "table_bucket", "stack_bucket",
            "pad_rows", "pad_rows_with_last"]
 
 #: The fewest rows a traversal view pads a table (triangles, nodes, cells) to, so every
@@ -31,6 +31,14 @@ def batch_bucket(n: int) -> int:
     to 64, else ``n`` rounded up to a sixteenth of the next power of two (at most 1/8
     more work), so batches of similar sizes share one compiled program."""
     return _sixteenths(n, 64)
+
+
+def chunk_rows(n: int, most: int) -> int:
+    """Rows per chunk when ``n`` rows are cut into equal chunks of at most ``most`` (a
+    power of two) rows: a :func:`batch_bucket` size, the last chunk padded to it, so
+    every chunk shares one compiled program."""
+    chunks = -(-max(int(n), 1) // most)
+    return min(batch_bucket(-(-max(int(n), 1) // chunks)), most)
 
 
 def table_bucket(n: int) -> int:

@@ -108,15 +108,10 @@ def _lights(args, mesh, cam):
     return lights
 
 
-def render(args: argparse.Namespace) -> int:
-    import jax
-    import jax.numpy as jnp
-    from PIL import Image
-
+def _build_scene(args: argparse.Namespace):
+    """The mesh, camera and :class:`jaxcast.Scene` the arguments ask for, and the
+    seconds the scene (its BVH) took to build."""
     import jaxcast as jc
-    from jaxcast.rays import EMPTY_TMAX, EMPTY_TMIN, unchecked_rays
-    from jaxcast.renderer.effects import EFFECTS, render_rays
-    from jaxcast.renderer.shading import depth_colors, normal_colors, to_uint8
 
     path = args.mesh or jc.geometry.default_scene_path()
     mesh = jc.load(path)
@@ -133,14 +128,24 @@ def render(args: argparse.Namespace) -> int:
                      lights=_lights(args, mesh, cam) if shaded else (),
                      ambient_occlusion=args.ao if shaded else None,
                      ambient=0.15 if shaded else None, kernel=args.kernel)
-    build_s = time.perf_counter() - t0
-    rays = cam.rays()
-    n = rays.count
-    # Equal tiles of at most TILE_RAYS rays (multiples of 4096), the last one padded
-    # with empty rays (tmin > tmax: they miss at once and spawn nothing).
-    tiles = -(-n // TILE_RAYS)
-    tile = min(-(-(-(-n // tiles)) // 4096) * 4096, TILE_RAYS)
+    return path, mesh, cam, scene, time.perf_counter() - t0
 
+
+def _render_tiles(scene, rays, profile: bool):
+    """Render ``rays`` in equal tiles of at most :data:`TILE_RAYS` (one compiled
+    program): ``(color, depth, normal)`` per ray, rays traced and seconds per effect,
+    the seconds of the first tile and the tile size."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcast._shapes import chunk_rows
+    from jaxcast.rays import EMPTY_TMAX, EMPTY_TMIN, unchecked_rays
+    from jaxcast.renderer.effects import EFFECTS, render_rays
+
+    n = rays.count
+    # Equal tiles, the last one padded with empty rays (tmin > tmax: they miss at once
+    # and spawn nothing).
+    tile = chunk_rows(n, TILE_RAYS)
     progress = _Progress(n, "render")
     parts: list = []
     counts = {e: 0 for e in EFFECTS}
@@ -156,18 +161,32 @@ def render(args: argparse.Namespace) -> int:
             o = jnp.concatenate([o, jnp.broadcast_to(o[:1], (tile - k, 3))])
             d = jnp.concatenate([d, jnp.broadcast_to(d[:1], (tile - k, 3))])
         batch = unchecked_rays(o, d, jnp.where(live, 0.0, EMPTY_TMIN), jnp.where(live, jnp.inf, EMPTY_TMAX))
-        color, depth, normal, _, stats = render_rays(scene, batch, profile=args.stats)
+        color, depth, normal, _, stats = render_rays(scene, batch, profile=profile)
         jax.block_until_ready(color)
         parts.append((color[:k], depth[:k], normal[:k]))
         for e in EFFECTS:
             counts[e] += int(stats.rays[e])
         counts["primary"] -= tile - k
-        for e, s in stats.seconds.items():
-            seconds[e] = seconds.get(e, 0.0) + s
+        for e, sec in stats.seconds.items():
+            seconds[e] = seconds.get(e, 0.0) + sec
         progress.update(min(start + tile, n))
         first_s = first_s if first_s is not None else time.perf_counter() - t1
-    cast_s = time.perf_counter() - t1
     color, depth, normal = (jnp.concatenate(x) for x in zip(*parts))
+    return color, depth, normal, counts, seconds, first_s, tile
+
+
+def render(args: argparse.Namespace) -> int:
+    import jax.numpy as jnp
+    from PIL import Image
+
+    from jaxcast.renderer.shading import depth_colors, normal_colors, to_uint8
+
+    path, mesh, cam, scene, build_s = _build_scene(args)
+    rays = cam.rays()
+    n = rays.count
+    t1 = time.perf_counter()
+    color, depth, normal, counts, seconds, first_s, tile = _render_tiles(scene, rays, args.stats)
+    cast_s = time.perf_counter() - t1
     hit = jnp.isfinite(depth)
     if args.mode == "normals":
         color = normal_colors(normal, hit, scene.background)

@@ -47,7 +47,7 @@ from ._pytree import pytree_dataclass
 __all__ = ["KERNELS", "RayLanes", "prepare_lanes", "ray_box", "intersect", "gamma", "slab_widening",
            "widen_boxes", "check_kernel", "PointLanes", "point_box_distance2",
            "closest_point_on_triangle", "closest_point_smooth", "FEATURE_FACE", "FEATURE_EDGES",
-           "FEATURE_VERTICES"]
+           "FEATURE_VERTICES", "FEATURE_COUNT"]
 
 KERNELS = ("watertight", "moller")
 
@@ -268,6 +268,7 @@ def widen_boxes(lo, hi, xp=jnp):
 FEATURE_FACE = 0
 FEATURE_EDGES = (1, 2, 3)
 FEATURE_VERTICES = (4, 5, 6)
+FEATURE_COUNT = 7
 
 
 @pytree_dataclass
@@ -323,40 +324,62 @@ def closest_point_on_triangle(p: PointLanes, coords: jax.Array, row: jax.Array):
     e0 = (v1x - v0x, v1y - v0y, v1z - v0z)  # v0 -> v1
     e1 = (v2x - v1x, v2y - v1y, v2z - v1z)  # v1 -> v2
     e2 = (v0x - v2x, v0y - v2y, v0z - v2z)  # v2 -> v0
+    best_d, u, v, feature, r = _nearest_on_boundary((a, b, c), (e0, e1, e2))
+    fd, fu, fv, r_face, inside = _projection_inside((a, b, c), (e0, e1, e2))
+    inside = inside & (fd <= best_d)
+    d2 = jnp.where(inside, fd, best_d)
+    u = jnp.where(inside, fu, u)
+    v = jnp.where(inside, fv, v)
+    feature = jnp.where(inside, FEATURE_FACE, feature).astype(jnp.int32)
+    rx, ry, rz = (jnp.where(inside, rf, re) for rf, re in zip(r_face, r))
+    return d2, u, v, feature, rx, ry, rz
 
-    def dot(x, y):
-        return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+def _dot3(x, y):
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2]
+
+
+def _nearest_on_boundary(corners, edges):
+    """The triangle's boundary nearest the point: ``(d2, u, v, feature, r)`` over its
+    three edges (segment projections clamped to their end points), ``corners`` the
+    vertices relative to the point and ``edges`` ``v0->v1, v1->v2, v2->v0``, each a
+    tuple of ``x, y, z`` component arrays; ``r = q - point``."""
 
     def on_edge(s, e):
-        t = _safe_ratio(-dot(s, e), dot(e, e))
+        t = _safe_ratio(-_dot3(s, e), _dot3(e, e))
         r = (s[0] + t * e[0], s[1] + t * e[1], s[2] + t * e[2])
-        return t, r, dot(r, r)
+        return t, r, _dot3(r, r)
 
-    t0, r0, d0 = on_edge(a, e0)
-    t1, r1, d1 = on_edge(b, e1)
-    t2, r2, d2_ = on_edge(c, e2)
+    (t0, r0, d0), (t1, r1, d1), (t2, r2, d2) = (on_edge(s, e) for s, e in zip(corners, edges))
     # Nearest edge (ties to the lower index: vertex k is then reached from edge k).
     pick1 = d1 < d0
     best_d = jnp.minimum(d0, d1)
-    pick2 = d2_ < best_d
-    best_d = jnp.minimum(best_d, d2_)
+    pick2 = d2 < best_d
+    best_d = jnp.minimum(best_d, d2)
     k = jnp.where(pick2, 2, jnp.where(pick1, 1, 0))
     t = jnp.where(pick2, t2, jnp.where(pick1, t1, t0))
-    rx = jnp.where(pick2, r2[0], jnp.where(pick1, r1[0], r0[0]))
-    ry = jnp.where(pick2, r2[1], jnp.where(pick1, r1[1], r0[1]))
-    rz = jnp.where(pick2, r2[2], jnp.where(pick1, r1[2], r0[2]))
+    r = tuple(jnp.where(pick2, r2[i], jnp.where(pick1, r1[i], r0[i])) for i in range(3))
     # Edge k runs from vertex k to vertex k+1: barycentrics (weights of v1, v2).
     u = jnp.where(k == 0, t, jnp.where(k == 1, 1 - t, 0))
     v = jnp.where(k == 0, 0, jnp.where(k == 1, t, 1 - t))
-    feature = jnp.where(t <= 0, 4 + k, jnp.where(t >= 1, 4 + (k + 1) % 3, 1 + k))
+    vertex0, edge0 = FEATURE_VERTICES[0], FEATURE_EDGES[0]
+    feature = jnp.where(t <= 0, vertex0 + k, jnp.where(t >= 1, vertex0 + (k + 1) % 3, edge0 + k))
+    return best_d, u, v, feature, r
 
-    # The face: the point's projection q, where it falls inside a triangle of nonzero
-    # area. Its barycentrics are the signed areas n . ((v_k - q) x e_k) / |n|^2 of the
-    # sub-triangles on the three edges, written (e_k x n) . (v_k - point) (the same,
-    # as q - point is along n): in-plane edge normals from the coordinates, vertices
-    # relative to the point, accurate however thin the triangle is. (Barycentrics from
-    # the Gram system of two edges square its condition number and decide slivers by
-    # rounding.)
+
+def _projection_inside(corners, edges):
+    """The point's projection onto the triangle's plane: ``(d2, u, v, r, inside)``,
+    ``inside`` where it falls inside a triangle of nonzero area (arguments as
+    :func:`_nearest_on_boundary`).
+
+    Its barycentrics are the signed areas n . ((v_k - q) x e_k) / |n|^2 of the
+    sub-triangles on the three edges, written (e_k x n) . (v_k - point) (the same, as
+    q - point is along n): in-plane edge normals from the coordinates, vertices
+    relative to the point, accurate however thin the triangle is. (Barycentrics from
+    the Gram system of two edges square its condition number and decide slivers by
+    rounding.)"""
+    a, b, c = corners
+    e0, e1, e2 = edges
     f = (-e2[0], -e2[1], -e2[2])  # v0 -> v2
     nx = e0[1] * f[2] - e0[2] * f[1]
     ny = e0[2] * f[0] - e0[0] * f[2]
@@ -373,16 +396,8 @@ def closest_point_on_triangle(p: PointLanes, coords: jax.Array, row: jax.Array):
                 + (e[0] * ny - e[1] * nx) * vertex[2])
 
     w0, w1, w2 = sub_area(a, e0), sub_area(b, e1), sub_area(c, e2)  # weights of v2, v0, v1
-    fu, fv = w2 * inv, w0 * inv
-    inside = area & (w0 >= 0) & (w1 >= 0) & (w2 >= 0) & (fd <= best_d)
-    d2 = jnp.where(inside, fd, best_d)
-    u = jnp.where(inside, fu, u)
-    v = jnp.where(inside, fv, v)
-    feature = jnp.where(inside, FEATURE_FACE, feature).astype(jnp.int32)
-    rx = jnp.where(inside, nx * s, rx)
-    ry = jnp.where(inside, ny * s, ry)
-    rz = jnp.where(inside, nz * s, rz)
-    return d2, u, v, feature, rx, ry, rz
+    inside = area & (w0 >= 0) & (w1 >= 0) & (w2 >= 0)
+    return fd, w2 * inv, w0 * inv, (nx * s, ny * s, nz * s), inside
 
 
 def closest_point_smooth(points: jax.Array, tri: jax.Array, feature: jax.Array):

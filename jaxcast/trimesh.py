@@ -54,8 +54,8 @@ engine inside ``Trimesh.__init__``, before a primitive has vertices. The BVH is 
 on first use and cached on the intersector; the cache is keyed on the mesh's content
 hash (``mesh.__hash__``, as trimesh's own engines do), so editing the mesh's vertices
 or faces (or a primitive's parameters) rebuilds it. Rays are traced in chunks of at most
-:data:`CHUNK` and padded to one of :data:`BUCKETS` sizes, so calls with different ray
-counts reuse a handful of compiled programs and memory stays bounded.
+:data:`CHUNK` and padded to a power of two (at least :data:`SMALLEST_CHUNK`), so calls
+with different ray counts reuse a handful of compiled programs and memory stays bounded.
 """
 
 from __future__ import annotations
@@ -69,17 +69,19 @@ import numpy as np
 from trimesh import caching
 
 from . import query
+from ._checks import check_int
+from ._shapes import bucket
 from .accel import BVH
 from .geometry import Mesh, float_dtype
 from .rays import unchecked_rays
 
 __all__ = ["RayMeshIntersector", "install", "uninstall", "installed", "is_installed",
-           "closest_point", "signed_distance", "BUCKETS", "CHUNK"]
+           "closest_point", "signed_distance", "SMALLEST_CHUNK", "CHUNK"]
 
-#: Padded ray counts; a call traces ``ceil(n / CHUNK)`` chunks, each padded to the
-#: smallest bucket that holds it.
-BUCKETS = (256, 1024, 4096, 16384, 65536)
-CHUNK = BUCKETS[-1]
+#: A call traces ``ceil(n / CHUNK)`` chunks of rays, each padded to a power of two of
+#: at least ``SMALLEST_CHUNK`` rows.
+SMALLEST_CHUNK = 256
+CHUNK = 1 << 16
 #: Slots per ray tried in turn by ``intersects_id(multiple_hits=True)``: rays that fill
 #: one size are traced again with the next, up to ``max_hits``.
 HIT_BUCKETS = (8, 32, 128)
@@ -102,10 +104,7 @@ def _as_rays_array(name: str, x: Any) -> np.ndarray:
 
 
 def _bucket(m: int) -> int:
-    for b in BUCKETS:
-        if m <= b:
-            return b
-    return CHUNK
+    return bucket(m, SMALLEST_CHUNK)
 
 
 class RayMeshIntersector:
@@ -231,8 +230,7 @@ class RayMeshIntersector:
           in ascending order, nearest first; one entry per surface crossing.
         """
         origins, unit, valid = self._prepare(ray_origins, ray_directions)
-        if isinstance(max_hits, bool) or not isinstance(max_hits, (int, np.integer)) or max_hits < 1:
-            raise ValueError(f"max_hits must be a positive integer, got {max_hits!r}")
+        check_int("max_hits", max_hits)
         n = origins.shape[0]
         empty_i = np.zeros(0, np.int64)
         if n == 0:
