@@ -23,10 +23,11 @@ RESULTS = os.path.join(HERE, "results")
 
 
 def meshes(quick: bool):
-    tests = os.path.join(os.path.dirname(HERE), "tests", "data")
-    out = [("fandisk", os.path.join(tests, "fandisk.obj.gz"))]
+    from jaxcast.testing import DATA_DIR
+
+    out = [("fandisk", os.path.join(DATA_DIR, "fandisk.obj.gz"))]
     if not quick:
-        out += [("rocker-arm", os.path.join(tests, "rocker-arm.obj.gz")),
+        out += [("rocker-arm", os.path.join(DATA_DIR, "rocker-arm.obj.gz")),
                 ("bunny", os.path.join(HERE, "data", "stanford-bunny.obj"))]
     return [(name, jc.load(path)) for name, path in out]
 

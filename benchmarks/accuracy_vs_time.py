@@ -13,7 +13,7 @@ Three measurements, all in one run (the machine is shared: compare within a run)
    (a leak: the ray escapes without hitting anything; a subset of the rays of 2 for
    most configurations). BruteForce and BSP run on a small closed mesh (an icosphere).
 2. **Leaks at scale.** BVH, float32, both kernels, at least 10 million vertex/edge rays
-   over ``tests/data/fandisk.obj.gz`` and ``tests/data/rocker-arm.obj.gz`` in full mode,
+   over ``jaxcast/data/fandisk.obj.gz`` and ``jaxcast/data/rocker-arm.obj.gz`` in full mode,
    timed in the same run (watertight/Möller time ratio), beside Embree (Open3D
    ``RaycastingScene``) on the very same float32 rays.
 3. **Self-hits of secondary rays** at scales 1e-3, 1 and 1e6 (fandisk, float32):

@@ -40,11 +40,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import BUNNY, RESULTS, machine  # noqa: E402
 
 import jaxcast as jc  # noqa: E402
+from jaxcast.testing import DATA_DIR  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-TESTS_DATA = os.path.join(HERE, os.pardir, "tests", "data")
-MESHES = {"rocker-arm": os.path.join(TESTS_DATA, "rocker-arm.obj.gz"),
-          "fandisk": os.path.join(TESTS_DATA, "fandisk.obj.gz")}
+MESHES = {"rocker-arm": os.path.join(DATA_DIR, "rocker-arm.obj.gz"),
+          "fandisk": os.path.join(DATA_DIR, "fandisk.obj.gz")}
 EYE, TARGET, UP, FOV = (0.3, 0.5, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0
 MOTIONS = {
     "translate": ("translate", (1.0, 0.0, 0.0)),

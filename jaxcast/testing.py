@@ -17,12 +17,11 @@ helper                         what it gives
 :func:`random_soup`            random overlapping, intersecting triangles
 :func:`inside_points`          points strictly inside a closed mesh (float64 parity)
 :func:`triangle_box_overlap`   triangle/box overlap by a 2D linear program (not SAT)
-:func:`load_trimesh`           the test meshes (``fandisk``, ``rocker-arm``)
+:func:`load_trimesh`           the shipped meshes (``fandisk``, ``rocker-arm``, ``spot``)
 =============================  =========================================================
 
-Test meshes live in the repository's ``tests/data``, which a source checkout has and
-an installed package does not: :func:`load_trimesh` looks there (found relative to
-this file, so a clone or an editable install works), or in ``data_dir`` when given.
+The test meshes ship with the package (:data:`DATA_DIR`), so everything here works
+from an installed package as from a source checkout.
 """
 
 from __future__ import annotations
@@ -36,33 +35,22 @@ import numpy as np
 
 __all__ = ["brute_force", "hit_distances", "all_hits_reference", "random_rays",
            "random_box_rays", "random_soup", "inside_points", "triangle_box_overlap",
-           "load_trimesh", "repo_data_dir", "closest_point", "closest_point_triangles",
+           "load_trimesh", "DATA_DIR", "closest_point", "closest_point_triangles",
            "winding_number"]
 
 
 # --- meshes -----------------------------------------------------------------------------
-def repo_data_dir() -> str:
-    """``tests/data`` of the source checkout this module sits in.
-
-    Raises ``FileNotFoundError`` when there is none (an installed package ships no test
-    data): pass ``data_dir`` to :func:`load_trimesh` then.
-    """
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                        "tests", "data")
-    if not os.path.isdir(path):
-        raise FileNotFoundError(
-            f"no tests/data next to the jaxcast package (looked for {path}); test meshes "
-            "come with a source checkout: pass data_dir= to load_trimesh")
-    return path
+#: Where the package keeps its meshes (``spot``, ``fandisk``, ``rocker-arm``).
+DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
 
 
 def load_trimesh(name: str, data_dir: str | os.PathLike | None = None):
-    """A test mesh ``<data_dir>/<name>.obj.gz`` as an unprocessed ``trimesh.Trimesh``
-    (vertex and face order as in the file). ``data_dir``: default
-    :func:`repo_data_dir`."""
+    """A mesh ``<data_dir>/<name>.obj.gz`` as an unprocessed ``trimesh.Trimesh`` (vertex
+    and face order as in the file). ``data_dir``: default :data:`DATA_DIR`, the meshes
+    that ship with the package (``fandisk``, ``rocker-arm``, ``spot``)."""
     import trimesh
 
-    folder = repo_data_dir() if data_dir is None else os.fspath(data_dir)
+    folder = DATA_DIR if data_dir is None else os.fspath(data_dir)
     with gzip.open(os.path.join(folder, f"{name}.obj.gz"), "rb") as f:
         return trimesh.load(io.BytesIO(f.read()), file_type="obj", process=False)
 

@@ -105,7 +105,7 @@ def write_stand_ins(models: str, data: str, seed: int = 0) -> None:
     seven_eighths.apply_translation([-10.0, -10.0, -10.0])
     teapot = trimesh.creation.uv_sphere(radius=10.0, count=[16, 16])
     teapot.update_faces(teapot.triangles_center[:, 2] < 8.0)
-    with gzip.open(os.path.join(REPO, "tests", "data", "fandisk.obj.gz"), "rb") as f:
+    with gzip.open(os.path.join(REPO, "jaxcast", "data", "fandisk.obj.gz"), "rb") as f:
         fandisk = trimesh.load(io.BytesIO(f.read()), file_type="obj")
     meshes = {
         "unit_cube.STL": trimesh.creation.box(),
