@@ -41,6 +41,8 @@ array                    shape, dtype     meaning
 ``fragments``            (m, K, D) float  fragment geometry, node by node (the node's
                                           splitter first), nodes in breadth-first order
 ``source``               (m,) int32       input polygon of each fragment
+``fragment_faces``       (m, K*D) float   that input polygon's vertices: what rays are
+                                          tested against (see below)
 ``fragment_node``        (m,) int32       node that stores the fragment
 ``fragment_flipped``     (m,) bool        fragment faces against its node's normal
 ``node_plane``           (N, D+1) float   unit normal and offset: ``n . x = offset``
@@ -49,6 +51,13 @@ array                    shape, dtype     meaning
 ``node_start``           (N,) int32       first fragment of the node
 ``node_count``           (N,) int32       fragments stored in the node (>= 1)
 =======================  ===============  ===========================================
+
+Rays meet a fragment's *input triangle* (``fragment_faces``), not the fragment: the
+fragments' split vertices are rounded to the stored dtype, which leaves cracks between
+fragments where a ray through a shared edge can slip through, while the input
+triangles are watertight under the watertight kernel. A hit outside the fragment's
+region is still a real hit, and traversal keeps the nearest, so the answer is the
+same; a face met through several fragments is one crossing for ``all_hits``.
 """
 
 from __future__ import annotations
@@ -356,6 +365,7 @@ class BSP(Accelerator):
 
     fragments: jax.Array
     source: jax.Array
+    fragment_faces: jax.Array
     polygons: jax.Array
     fragment_node: jax.Array
     fragment_flipped: jax.Array
@@ -419,6 +429,7 @@ class BSP(Accelerator):
         obj = cls(
             fragments=jnp.asarray(host["fragments"], dtype),
             source=i32(host["source"]),
+            fragment_faces=jnp.asarray(polys.reshape(polys.shape[0], -1)[host["source"]], dtype),
             polygons=jnp.asarray(polys, dtype),
             fragment_node=i32(host["fragment_node"]),
             fragment_flipped=jnp.asarray(host["fragment_flipped"]),
@@ -459,15 +470,15 @@ class BSP(Accelerator):
 
     @property
     def triangles(self) -> TriangleTable:
-        """The fragments as a triangle table (3D trees): rows are fragment ids, ``prim``
-        is the input triangle (``source``)."""
+        """The fragments' input triangles as a triangle table (3D trees): rows are
+        fragment ids, ``prim`` is the input triangle (``source``); see the module
+        docstring for why rays meet the input triangle."""
         self._check_3d("ray casting")
-        return TriangleTable(coords=self.fragments.reshape(-1, 9), prim=self.source)
+        return TriangleTable(coords=self.fragment_faces, prim=self.source)
 
     def face_coords(self, rows: jax.Array) -> jax.Array:
-        """The input triangle of each fragment row, so that hits report barycentrics of
-        the input face (a fragment lies in its input triangle's plane)."""
-        return self.polygons.reshape(self.polygons.shape[0], -1)[self.source[rows]]
+        """The input triangle of each fragment row (the rows of :attr:`triangles`)."""
+        return self.fragment_faces[rows]
 
     @property
     def nbytes(self) -> int:

@@ -94,7 +94,10 @@ def _build_tree(pts: np.ndarray, root_lo: np.ndarray, root_size: float, margin: 
     while level_lo.shape[0]:
         k = level_lo.shape[0]
         count = np.bincount(pair_node, minlength=k)
-        split = (count > leaf_size) & (depth < max_depth)
+        # Octants no larger than the listing margin, grown by it, would overlap their
+        # neighbours (far from the origin the margin outgrows a small mesh): every ray
+        # would meet them all, so such nodes stay leaves.
+        split = (count > leaf_size) & (depth < max_depth) & (size / 2 > margin)
         # Codes of this level's nodes: internal ids continue the breadth-first count.
         internal_rank = np.cumsum(split) - 1
         leaf_rank = np.cumsum(~split) - 1
