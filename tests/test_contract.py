@@ -22,19 +22,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
 
 import jaxcast as jc
-from conftest import ACCELERATORS
+from conftest import ACCELERATORS, CONTRACT_CHUNK, two_spheres
 from jaxcast.accel.base import Accelerator
-from jaxcast._shapes import batch_bucket
 from jaxcast.testing import brute_force, hit_distances, random_rays, triangle_box_overlap
+
+# Every answer here is checked against float64 near its rounding limits: the whole
+# contract runs again under XLA's default compile options (conftest, .ci/run).
+pytestmark = pytest.mark.xla_numerics
 
 N = 512  # rays per contract scene
 N_POINTS = 128  # contains points (three rays of up to 32 crossings each: the costly query)
 # Queries run on slices of CHUNK rays: a batch of one pads to the same bucket
-# (batch_bucket), so each accelerator and query compiles one program for all checks.
-CHUNK = batch_bucket(1)
+# (jaxcast._shapes.batch_bucket), so each accelerator and query compiles one program for all checks.
+CHUNK = CONTRACT_CHUNK
 MAX_HITS = 8
 REL_T = 1e-5
 AMBIGUOUS = 1e-4  # barycentric margin within which float32 may decide either way
@@ -113,21 +115,9 @@ def _points_and_parity(v, f, rng, lo, hi, n=N_POINTS):
     return pts.astype(np.float32), votes[0][sure][:n]
 
 
-def _two_spheres():
-    """Two interpenetrating bumpy icospheres (2 x 320 faces): closed, non-convex, with
-    triangles crossing each other along the intersection curve."""
-    tm = trimesh.creation.icosphere(subdivisions=2)
-    rng = np.random.default_rng(3)
-    parts = []
-    for center in ([-0.45, 0.0, 0.0], [0.5, 0.2, 0.1]):
-        bumpy = tm.vertices * (1 + 0.15 * rng.uniform(size=(len(tm.vertices), 1)))
-        parts.append(bumpy * 0.8 + center)
-    return np.concatenate(parts), np.concatenate([tm.faces, tm.faces + len(tm.vertices)])
-
-
 # One scene for every accelerator and query (compiles are per scene and query).
 SCENES = {
-    "two-spheres": lambda: Scene("two-spheres", *_two_spheres(), seed=11, closed=True),
+    "two-spheres": lambda: Scene("two-spheres", *two_spheres(), seed=11, closed=True),
 }
 SCENE = "two-spheres"
 _BUILT: dict = {}
@@ -240,11 +230,11 @@ QUERIES = {
 EMPTY = {
     "closest_hit": (lambda a, r, p: jc.closest_hit(a, r),
                     dict(t=((0,), "float32"), prim=((0,), "int32"), u=((0,), "float32"),
-                         v=((0,), "float32"), geom=((0,), "int32"))),
+                         v=((0,), "float32"), geom=((0,), "int32"), row=((0,), "int32"))),
     "any_hit": (lambda a, r, p: dict(hit=jc.any_hit(a, r)), dict(hit=((0,), "bool"))),
     "all_hits": (lambda a, r, p: jc.all_hits(a, r, max_hits=3),
                  dict(t=((0, 3), "float32"), prim=((0, 3), "int32"), u=((0, 3), "float32"),
-                      v=((0, 3), "float32"), geom=((0, 3), "int32"))),
+                      v=((0, 3), "float32"), geom=((0, 3), "int32"), row=((0, 3), "int32"))),
     "count_hits": (lambda a, r, p: dict(count=jc.count_hits(a, r)), dict(count=((0,), "int32"))),
     "contains": (lambda a, r, p: dict(inside=jc.contains(a, p)), dict(inside=((0,), "bool"))),
 }
@@ -427,11 +417,15 @@ def check_bvh_structure(bvh, v, f):
     np.testing.assert_array_equal(np.sort(np.concatenate(leaves)), np.arange(len(prim)))
 
 
-def _listed_vs_overlap(cell_lo, cell_hi, cells_of_tri, tris, margin):
-    """Every (cell, triangle) pair that overlaps (independent float64 test) is listed,
-    and every listed pair overlaps the cell grown by four margins (the build grows
-    cells by one; its separating-axis test and this linear program disagree by up to
-    about two on triangles that just touch a grown cell)."""
+def _listed_vs_overlap(cell_lo, cell_hi, cells_of_tri, tris, margin, overlap="triangle"):
+    """Every (cell, triangle) pair that overlaps (independent float64 test) is listed.
+    ``overlap="triangle"``: every listed pair overlaps the cell grown by four margins
+    (the build grows cells by one; its separating-axis test and this linear program
+    disagree by up to about two on triangles that just touch a grown cell).
+    ``overlap="box"``: a pair is listed when the triangle's bounding box meets the cell
+    grown by one margin: every pair whose bounding box meets the cell is listed, every
+    listed one meets it grown by two margins, and some listed triangles do not touch
+    their cell (else the box test was not used)."""
     k, m = cell_lo.shape[0], tris.shape[0]
     tlo, thi = tris.min(axis=1), tris.max(axis=1)
     pairs = []
@@ -443,18 +437,28 @@ def _listed_vs_overlap(cell_lo, cell_hi, cells_of_tri, tris, margin):
     ci = np.concatenate([p[0] for p in pairs])
     ti = np.concatenate([p[1] for p in pairs])
     overlaps = triangle_box_overlap(tris[ti], cell_lo[ci], cell_hi[ci])
-    overlaps_grown = triangle_box_overlap(tris[ti], cell_lo[ci], cell_hi[ci], tol=4 * margin)
     key = ci * m + ti
     listed_keys = np.array([c * m + t for c, ts in enumerate(cells_of_tri) for t in ts], np.int64)
     listed = np.isin(key, listed_keys)
     missing = overlaps & ~listed
     assert not missing.any(), f"{missing.sum()} (cell, triangle) overlaps not listed"
-    assert np.isin(listed_keys, key[overlaps_grown]).all(), "a cell lists a triangle it does not touch"
     assert overlaps.sum() >= m, "some triangle is in no cell"
+    if overlap == "triangle":
+        overlaps_grown = triangle_box_overlap(tris[ti], cell_lo[ci], cell_hi[ci], tol=4 * margin)
+        assert np.isin(listed_keys, key[overlaps_grown]).all(), "a cell lists a triangle it does not touch"
+    else:
+        def boxes_meet(grow):
+            return np.all((tlo[ti] <= cell_hi[ci] + grow) & (thi[ti] >= cell_lo[ci] - grow), axis=1)
+
+        missing = boxes_meet(0.0) & ~listed
+        assert not missing.any(), f"{missing.sum()} (cell, triangle box) overlaps not listed"
+        assert np.isin(listed_keys, key[boxes_meet(2 * margin)]).all(), \
+            "a cell lists a triangle whose bounding box does not reach it"
+        assert (listed & ~overlaps).any(), "box overlap listed only triangles that touch their cells"
     return int(overlaps.sum())
 
 
-def check_grid_structure(grid, v, f):
+def check_grid_structure(grid, v, f, overlap="triangle"):
     tris = v[f]
     offsets = np.asarray(grid.cell_offsets)
     listed = np.asarray(grid.cell_tris)
@@ -467,7 +471,8 @@ def check_grid_structure(grid, v, f):
     assert np.all(tris.min(axis=(0, 1)) >= lower) and np.all(tris.max(axis=(0, 1)) <= upper)
     np.testing.assert_allclose(lower + size * np.array(grid.resolution), upper, rtol=1e-6)
     cells = [listed[offsets[i]:offsets[i + 1]] for i in c]
-    _listed_vs_overlap(lower + ijk * size, lower + (ijk + 1) * size, cells, tris, float(grid.margin))
+    _listed_vs_overlap(lower + ijk * size, lower + (ijk + 1) * size, cells, tris, float(grid.margin),
+                       overlap)
 
 
 def check_octree_structure(octree, v, f):
@@ -576,12 +581,8 @@ def test_boundary_build_structure(build):
     scene = _scene(SCENE)
     accel = BOUNDARY_BUILDS[build](scene.mesh)
     if build == "grid-box-overlap":
-        # box overlap lists more: only "every overlap listed" holds; check it directly
-        check = check_grid_structure
-        try:
-            check(accel, scene.v, scene.f)
-        except AssertionError as e:
-            assert "does not touch" in str(e), e
+        # Box overlap lists by bounding boxes: checked against them.
+        check_grid_structure(accel, scene.v, scene.f, overlap="box")
         return
     STRUCTURE[type(accel)](accel, scene.v, scene.f)
 

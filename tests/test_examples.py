@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 
 import numpy as np
 import trimesh
@@ -55,3 +56,23 @@ def test_fit_silhouette_example(tmp_path):
     assert shape["final_iou"] > shape["start_iou"]
     for name in ("loss.png", "views.png"):
         assert min(Image.open(out / name).size) > 0
+
+
+def test_fit_light_example(tmp_path, capsys):
+    out = tmp_path / "light"
+    # 16 x 16 and 40 steps at a larger step size: the light converges in a few seconds.
+    assert _load("fit_light").main(["--size", "16", "--steps", "40", "--lr", "0.5", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    steps = re.findall(r"step +\d+ +loss ([0-9.e+-]+)", printed)
+    assert len(steps) == 40 and float(steps[-1]) < 0.05 * float(steps[0])
+    vector = lambda name: np.array(re.search(name + r" \[([^\]]*)\]", printed).group(1).split(), float)  # noqa: E731
+    # The recovered light, against the true one the example prints: within a tenth of
+    # the distance left after the first step.
+    first_error = float(re.search(r"\|error\| ([0-9.]+)", printed).group(1))
+    assert np.linalg.norm(vector("recovered") - vector("true light")) < 0.1 * first_error
+    images = {name: np.asarray(Image.open(out / f"{name}.png"), np.float64)
+              for name in ("target", "before", "after")}
+    assert images["target"].shape[:2] == (64, 64)  # 4x the size
+    before = np.abs(images["before"] - images["target"]).mean()
+    after = np.abs(images["after"] - images["target"]).mean()
+    assert before > 5 and after < 0.2 * before

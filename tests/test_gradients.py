@@ -104,12 +104,21 @@ def test_forward_mode_matches_reverse_mode(scene):
 
 
 def test_gradient_through_refit_under_jit(scene):
+    """The gradient computed inside jit (refit and traversal traced together) against
+    central differences of the loss along three random directions of all vertices,
+    float64: step 1e-6 on a mesh of size ~1 gives a truncation error ~1e-12 and a
+    rounding error ~1e-16 * |loss| / 1e-6 ~ 1e-9, far below rtol 1e-6."""
     with jax.enable_x64(True):
         f = jax.jit(lambda v: _loss(scene["bvh"], v, scene["origins"], scene["directions"],
                                     scene["weights"]))
-        g = jax.grad(f)(jnp.asarray(scene["vertices"]))
-        assert g.shape == scene["vertices"].shape and np.isfinite(np.asarray(g)).all()
-        assert np.abs(np.asarray(g)).max() > 0
+        g = np.asarray(jax.jit(jax.grad(f))(jnp.asarray(scene["vertices"])))
+        assert g.shape == scene["vertices"].shape
+        rng = np.random.default_rng(7)
+        for _ in range(3):
+            w = rng.normal(size=g.shape)
+            fd = (float(f(scene["vertices"] + EPS * w)) - float(f(scene["vertices"] - EPS * w))) / (2 * EPS)
+            assert abs(fd) > 1e-2
+            np.testing.assert_allclose(float(np.sum(g * w)), fd, rtol=1e-6)
 
 
 def test_misses_have_zero_gradient_and_no_nan():

@@ -186,6 +186,7 @@ def _axis_rays(mesh, resolution):
     return np.concatenate([o, miss_o]), np.concatenate([d, miss_d])
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("resolution", [pytest.param(4, marks=pytest.mark.slow), 16])
 def test_axis_aligned_and_grid_plane_rays(fandisk, resolution):
     grid = jc.Grid.build(fandisk, resolution=(resolution,) * 3)
@@ -196,6 +197,7 @@ def test_axis_aligned_and_grid_plane_rays(fandisk, resolution):
         _check_against_reference(accel, fandisk, o, d)
 
 
+@pytest.mark.xla_numerics
 def test_rays_in_a_shared_plane():
     """A flat mesh lying exactly in a grid plane (z = 0.5 of a unit box): rays inside
     that plane (zero z component) and rays crossing it."""

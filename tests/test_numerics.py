@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
+from conftest import ACCELERATORS, N_RAYS, chunked_rays, float32_ambiguity, two_spheres
 from jaxcast.testing import brute_force, inside_points
 
 
@@ -41,6 +42,102 @@ def test_rays_through_vertices_and_edges_do_not_leak_out_of_closed_meshes(mesh_n
         # Convex: the ray leaves exactly at the aimed-at point. (In a non-convex mesh a
         # ray may graze a vertex from inside without crossing and leave farther on.)
         np.testing.assert_allclose(np.asarray(hits.t), 1.0, rtol=1e-5)
+
+
+def _entering_rays(tm: trimesh.Trimesh, n: int, rng):
+    """``n`` rays from outside aimed exactly at vertices and at points of shared edges
+    (midpoints and random points along them) of the closed ``tm``, each entering the
+    solid there: its direction points into every face around the aimed-at feature.
+    Returns float32 ``(origins, directions)`` with ``origin + direction`` the target."""
+    edges = tm.edges_unique
+    by_edge = {tuple(sorted(e)): f for e, f in zip(tm.face_adjacency_edges, tm.face_adjacency)}
+    vertex_faces = [row[row >= 0] for row in tm.vertex_faces]
+    out_o, out_d = [], []
+    while sum(len(x) for x in out_o) < n:
+        kind = rng.random(256)
+        lam = np.where(kind < 0.5, 0.5, rng.uniform(0.05, 0.95, 256))
+        pick_v = rng.integers(0, len(tm.vertices), 256)
+        pick_e = rng.integers(0, len(edges), 256)
+        at_vertex = kind < 0.3
+        target = np.where(at_vertex[:, None], tm.vertices[pick_v],
+                          (1 - lam)[:, None] * tm.vertices[edges[pick_e, 0]]
+                          + lam[:, None] * tm.vertices[edges[pick_e, 1]])
+        faces = [vertex_faces[v] if a else by_edge[tuple(sorted(edges[e]))]
+                 for a, v, e in zip(at_vertex, pick_v, pick_e)]
+        normal = np.array([tm.face_normals[f].mean(axis=0) for f in faces])
+        w = normal / np.linalg.norm(normal, axis=1, keepdims=True) + 0.4 * rng.normal(size=(256, 3))
+        d = -w / np.linalg.norm(w, axis=1, keepdims=True)
+        # Entering: into every face around the feature, by a clear angle.
+        enter = np.array([np.all(tm.face_normals[f] @ di < -0.1) for f, di in zip(faces, d)])
+        origin = target - 2 * tm.scale * d
+        out_o.append(origin[enter]), out_d.append((target - origin)[enter])
+    o, d = np.concatenate(out_o)[:n], np.concatenate(out_d)[:n]
+    return o.astype(np.float32), d.astype(np.float32)
+
+
+def test_float32_ambiguity_flags_rays_at_vertices_and_edges_and_no_others():
+    """The suite's filter of ambiguous rays (conftest.float32_ambiguity) is neither
+    everything nor nothing: rays from outside an icosphere through exact vertices and
+    edge midpoints are all ambiguous; rays through face centroids, and the same rays
+    moved 1e-3 off the features, are clear."""
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(256, 3))
+    o = 3 * o / np.linalg.norm(o, axis=1, keepdims=True)
+    features = np.vstack([tm.vertices[:128], tm.vertices[tm.edges_unique[:128]].mean(axis=1)])
+    at = float32_ambiguity(tm.vertices, tm.faces, o, features - o)
+    assert at.crossings.all()
+    assert 0.2 < at.closest.mean() < 0.8  # the nearest crossing is the feature about half the time
+    centroids = tm.triangles_center[:256]
+    assert not float32_ambiguity(tm.vertices, tm.faces, o, centroids - o).crossings.any()
+    off = features + 1e-3 * rng.normal(size=features.shape)
+    assert float32_ambiguity(tm.vertices, tm.faces, o, off - o).crossings.mean() < 0.05
+
+
+# The contract's scene (two closed bumpy spheres crossing each other: the contract's
+# compiled programs serve here too) and a box, whose faces lie in the planes grids and
+# octrees split at.
+WATERTIGHT_MESHES = {
+    "two-spheres": lambda: trimesh.Trimesh(*two_spheres(), process=False),
+    "box": lambda: trimesh.creation.box(extents=(1.0, 2.0, 0.5)).subdivide(),
+}
+
+
+@pytest.fixture(scope="module")
+def watertight_cases():
+    rng = np.random.default_rng(12)
+    out = {}
+    for name, make in WATERTIGHT_MESHES.items():
+        tm = make()
+        assert tm.is_watertight
+        out[name] = (tm, jc.Mesh(tm.vertices.astype(np.float32), tm.faces), *_entering_rays(tm, N_RAYS, rng))
+    return out
+
+
+@pytest.mark.xla_numerics
+@pytest.mark.parametrize("mesh_name", list(WATERTIGHT_MESHES))
+@pytest.mark.parametrize("accel_name", [name for name, _ in ACCELERATORS])
+def test_rays_into_vertices_and_edges_never_leak_on_any_accelerator(accel_name, mesh_name,
+                                                                    watertight_cases):
+    """Watertightness on every structure: 1024 rays from outside a closed mesh aimed
+    exactly at vertices, edge midpoints and random points of shared edges (float32, so
+    the ray passes within an ulp of the feature), each entering the solid there. Every
+    one must hit, no farther than the aimed-at point (on the convex box: at it), in
+    closest_hit and any_hit alike; a structure that drops a triangle near a cell or
+    node boundary, or a kernel that lets a ray slip between two faces, misses."""
+    tm, mesh, o, d = watertight_cases[mesh_name]
+    accel = dict(ACCELERATORS)[accel_name](mesh)
+    t, anyh = [], []
+    for rays, k in chunked_rays(o, d):
+        t.append(np.asarray(jc.closest_hit(accel, rays).t)[:k])
+        anyh.append(np.asarray(jc.any_hit(accel, rays))[:k])
+    t, anyh = np.concatenate(t), np.concatenate(anyh)
+    leaked = np.flatnonzero(~np.isfinite(t))
+    assert leaked.size == 0, f"{accel_name} leaked {leaked.size} of {t.size} rays (rays {leaked[:8]})"
+    assert np.all(t <= 1 + 1e-5)
+    if mesh_name == "box":
+        np.testing.assert_allclose(t, 1.0, rtol=1e-5)
+    assert anyh.all(), f"{accel_name} any_hit leaked {int((~anyh).sum())} of {anyh.size} rays"
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
@@ -139,6 +236,7 @@ def test_tmin_tmax_select_layers():
                                   [True, True, True, False, False])
 
 
+@pytest.mark.xla_numerics
 def test_grazing_rays_along_a_closed_mesh_agree_with_float64():
     """Rays nearly tangent to a sphere: hit/miss decided by tiny margins. Where the
     float64 answer is not ambiguous, float32 traversal must agree."""
@@ -190,6 +288,7 @@ def test_scaled_and_offset_meshes_keep_their_hits(scale, offset):
         np.testing.assert_array_equal(np.asarray(base.prim)[sure], ref[1][sure])
 
 
+@pytest.mark.xla_numerics
 def test_one_ray_alone_equals_the_same_ray_in_a_batch(fandisk_bvh, fandisk_rays):
     """Batching, lane refill and padding must not change a ray's answer."""
     o, d = fandisk_rays
@@ -219,6 +318,7 @@ def icosphere():
     return tm, jc.BVH.build(jc.Mesh.from_trimesh(tm))
 
 
+@pytest.mark.xla_numerics
 @_PROPERTY
 @given(seed=st.integers(0, 2**31 - 1), at_vertex=st.booleans())
 def test_rays_through_vertices_and_edges_count_each_crossing_once(icosphere, seed, at_vertex):
@@ -335,6 +435,7 @@ def test_random_rigid_transforms_give_the_same_hits(rigid_probe, q, shift):
     np.testing.assert_allclose(np.asarray(hits.t)[hit], t_ref[hit], rtol=1e-4)
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("pool_size", [1, 37, 2048])
 def test_results_do_not_depend_on_batch_order_or_pool_size(fandisk_bvh, fandisk_rays, pool_size):
     """Lane refill and chunking must not change a ray's answer, bit for bit: shuffled
@@ -366,9 +467,7 @@ def test_survey_coordinates_near_1e6_keep_their_hits_in_float32():
     10 m sphere at (1e6, -2e6, 5e5), rays from 40 m away, all float32. Against the same
     float32 inputs in float64 every clear hit is kept; against the exact (unrounded)
     geometry the float32 *inputs* are 0.06 m off and about 2% of the rays change answer,
-    which only relative coordinates (``jaxcast.relative``) avoid."""
-    from jaxcast import relative
-
+    which only relative coordinates (:class:`jaxcast.Frame`) avoid."""
     tm = trimesh.creation.icosphere(subdivisions=2)
     anchor = np.array([1e6, -2e6, 5e5])
     v = tm.vertices * 10 + anchor
@@ -385,7 +484,7 @@ def test_survey_coordinates_near_1e6_keep_their_hits_in_float32():
     np.testing.assert_allclose(np.asarray(hits.t)[sure], ref[0][sure], rtol=1e-5)
     # Relative coordinates: subtract an anchor in float64 on the host, then round.
     exact, sure_exact = _clear_hits_vs_float64(v, tm.faces, o, d)
-    frame = relative.Frame.around(v)
+    frame = jc.Frame.around(v)
     rel = jc.closest_hit(jc.BVH.build(jc.Mesh(frame.to_local(v), tm.faces)),
                          jc.Rays(frame.to_local(o), d.astype(np.float32)))
     np.testing.assert_array_equal(np.asarray(rel.prim)[sure_exact], exact[1][sure_exact])

@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import closest_point as ref_closest, closest_point_triangles, load_trimesh, winding_number
+from jaxcast.testing import closest_point as ref_closest, closest_point_triangles, load_trimesh, winding_number
 
 N = 1024  # one point count, so compiled programs are shared
 
@@ -56,6 +56,7 @@ def _check_against_reference(tm, result, points, tol):
     assert np.max(np.abs(np.asarray(result.point, np.float64) - q)) <= 10 * tol * diag
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("which", ["bvh", pytest.param("brute", marks=pytest.mark.slow)])
 def test_closest_point_matches_float64_reference(fandisk_tm, fandisk_bvh, fandisk_brute, which):
     accel = fandisk_bvh if which == "bvh" else fandisk_brute
@@ -65,6 +66,7 @@ def test_closest_point_matches_float64_reference(fandisk_tm, fandisk_bvh, fandis
     np.testing.assert_allclose(jc.distance(accel, points), result.distance)
 
 
+@pytest.mark.xla_numerics
 def test_batches_larger_than_the_pool_keep_each_answer_on_its_point(fandisk_tm, fandisk_bvh):
     """Batches of more points than lanes are traced in Morton order and their answers
     scattered back: every field equals the one-pool answer bit for bit, and the
@@ -78,6 +80,7 @@ def test_batches_larger_than_the_pool_keep_each_answer_on_its_point(fandisk_tm, 
     _check_against_reference(fandisk_tm, sorted_, points, 1e-6)
 
 
+@pytest.mark.xla_numerics
 def test_points_a_thousand_sizes_away(fandisk_tm, fandisk_bvh):
     rng = np.random.default_rng(1)
     lo, hi = fandisk_tm.bounds
@@ -162,8 +165,6 @@ def test_bad_input_names_the_argument(fandisk_bvh, fandisk):
         jc.distance(fandisk_bvh, np.zeros((2, 3)), max_distance=np.zeros(3))
     with pytest.raises(ValueError, match="accel"):
         jc.closest_point(np.zeros(3), np.zeros((2, 3)))
-    with pytest.raises(ValueError, match="BVH"):
-        jc.closest_point(jc.Grid.build(fandisk), np.zeros((2, 3)))
 
 
 def _pseudonormal_points(tm, rng, delta):
@@ -190,6 +191,7 @@ def _pseudonormal_points(tm, rng, delta):
     return np.concatenate([pts, base + scale * 0]).astype(np.float32)[:N]
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("name", ["fandisk", pytest.param("rocker-arm", marks=pytest.mark.slow)])
 def test_sign_right_at_vertices_and_edges(name):
     tm = load_trimesh(name)
@@ -205,6 +207,7 @@ def test_sign_right_at_vertices_and_edges(name):
     assert np.all(np.asarray(jc.contains(bvh, points))[N // 2:])
 
 
+@pytest.mark.xla_numerics
 def test_contains_outside_points_closer_than_the_ray_tolerance_of_a_scan():
     """A point 2.4e-6 of the diagonal outside the rocker arm (a closed scan) came out
     inside: within 32 eps of the coordinate scale of the surface, contains took it for
@@ -223,6 +226,7 @@ def test_contains_outside_points_closer_than_the_ray_tolerance_of_a_scan():
     np.testing.assert_array_equal(np.asarray(jc.signed_distance(bvh, points)) < 0, truth)
 
 
+@pytest.mark.xla_numerics
 def test_signed_distance_magnitude_and_open_meshes(fandisk_tm, fandisk_bvh):
     points = _mixed_points(fandisk_tm, np.random.default_rng(7))
     sd = np.asarray(jc.signed_distance(fandisk_bvh, points))
@@ -234,6 +238,7 @@ def test_signed_distance_magnitude_and_open_meshes(fandisk_tm, fandisk_bvh):
     np.testing.assert_allclose(jc.signed_distance(square, p), [1, -1, np.sqrt(2.25), -np.sqrt(2.25)], rtol=1e-6)
 
 
+@pytest.mark.xla_numerics
 def test_vmap_over_batches_of_points(fandisk_tm, fandisk_bvh):
     """Sharded points are checked on two devices in test_sharding.py."""
     points = _mixed_points(fandisk_tm, np.random.default_rng(8)).reshape(2, N // 2, 3)

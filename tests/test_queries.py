@@ -59,6 +59,7 @@ def test_bvh_closest_hit_matches_float64_brute_force(fandisk, fandisk_bvh, fandi
     np.testing.assert_allclose(point, expected, atol=1e-5 * scale)
 
 
+@pytest.mark.xla_numerics
 def test_bvh_equals_package_brute_force(fandisk_bvh, fandisk_brute, fandisk_rays):
     rays = jc.Rays(*(x[:256] for x in fandisk_rays))  # brute force is slow at fandisk's size
     a = jc.closest_hit(fandisk_bvh, rays)

@@ -10,7 +10,8 @@ import pytest
 import trimesh
 
 import jaxcast as jc
-from reference import brute_force
+from conftest import float32_ambiguity, rounded
+from jaxcast.testing import brute_force, hit_distances
 
 N_PER_MESH = 160  # rays aimed at each mesh (3 meshes + misses: 512 rays)
 CENTERS = np.array([[-3.0, 0.0, 0.0], [0.0, 0.0, 0.5], [3.0, 0.5, 0.0]])
@@ -103,16 +104,41 @@ def test_single_mesh_reports_geom_zero(fandisk_bvh, fandisk_rays):
     np.testing.assert_array_equal(np.asarray(hits.geom), np.where(prim >= 0, 0, -1))
 
 
-@pytest.mark.slow  # compiles all_hits for one more layout
 def test_all_hits_and_any_hit_over_meshes(meshes):
-    # One ray along x through the three meshes: crossings in order, each with its mesh.
+    """64 rays along +x through the three meshes (8 of them above everything): every
+    crossing, nearest first, with its mesh and that mesh's own face, as the float64
+    reference of each mesh alone finds them, on every ray whose crossings float32
+    cannot decide differently."""
+    rng = np.random.default_rng(5)
+    n = 64
+    y = np.where(np.arange(n) < 56, rng.uniform(-0.6, 0.9, n), 3.0)
+    o = rounded(np.column_stack([np.full(n, -6.0), y, rng.uniform(-0.6, 0.9, n)]))
+    d = rounded(np.column_stack([np.ones(n), rng.normal(0, 0.02, (n, 2))]))
     bvh = jc.BVH.build(meshes)
-    rays = jc.Rays(np.array([[-6.0, 0.05, 0.07], [-6.0, 9.0, 0.0]]), np.array([[1.0, 0, 0]] * 2))
-    hits = jc.all_hits(bvh, rays, max_hits=8)
-    np.testing.assert_array_equal(np.asarray(hits.geom)[0, :6], [0, 0, 1, 1, 2, 2])
-    np.testing.assert_array_equal(np.asarray(hits.geom)[0, 6:], [-1, -1])
-    assert np.all(np.asarray(hits.geom)[1] == -1)
-    np.testing.assert_array_equal(np.asarray(jc.any_hit(bvh, rays)), [True, False])
+    max_hits = 8
+    hits = jc.all_hits(bvh, jc.Rays(o, d), max_hits=max_hits)
+    # Reference: each mesh alone, every triangle crossed, merged by distance.
+    crossings = [[] for _ in range(n)]
+    for g, m in enumerate(meshes):
+        dist = hit_distances(rounded(m.vertices), np.asarray(m.faces), o, d)
+        for i, f in zip(*np.nonzero(np.isfinite(dist))):
+            crossings[i].append((dist[i, f], g, f))
+    crossings = [sorted(c) for c in crossings]
+    one = jc.Mesh.concatenate(meshes)
+    amb = float32_ambiguity(rounded(one.vertices), np.asarray(one.faces), o, d)
+    clear = ~amb.crossings
+    assert clear.mean() > 0.9
+    counts = np.array([len(c) for c in crossings])
+    assert counts.max() < max_hits and (counts[clear] == 6).any() and (counts[clear] == 0).any()
+    t, geom, prim = (np.asarray(x) for x in (hits.t, hits.geom, hits.prim))
+    for i in np.flatnonzero(clear):
+        k = counts[i]
+        want_t, want_geom, want_prim = (np.array([c[j] for c in crossings[i]]) for j in range(3))
+        np.testing.assert_array_equal(geom[i, :k], want_geom.astype(int), err_msg=f"ray {i}")
+        np.testing.assert_array_equal(prim[i, :k], want_prim.astype(int), err_msg=f"ray {i}")
+        assert np.all(np.abs(t[i, :k] - want_t) <= amb.t_tol_all[i]), (i, t[i, :k], want_t)
+        assert np.all(geom[i, k:] == -1) and np.all(prim[i, k:] == -1) and np.all(np.isinf(t[i, k:]))
+    np.testing.assert_array_equal(np.asarray(jc.any_hit(bvh, jc.Rays(o, d)))[clear], counts[clear] > 0)
 
 
 def test_bad_mesh_lists(meshes):
@@ -153,6 +179,7 @@ def test_refit_moves_one_part(name, parts, meshes, aimed):
     np.testing.assert_allclose(np.asarray(refit.t)[hit], t_ref[hit], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.xla_numerics
 def test_spawn_finds_the_right_triangle(meshes, aimed):
     """spawn re-evaluates the hit point from the hit face: with several meshes it must
     map (geom, prim) to the right row, so the new origins sit at the hit points."""

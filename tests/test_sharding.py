@@ -115,6 +115,7 @@ PROCESS = textwrap.dedent("""
 """)
 
 
+@pytest.mark.xla_numerics
 def test_sharded_rays_and_points_match_single_device():
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()

@@ -6,10 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
 
 import jaxcast as jc
-from conftest import N_RAYS
+from conftest import ACCELERATORS, N_RAYS, chunked_rays, two_spheres
 
 SCALES = (1e-3, 1.0, 1e6)
 
@@ -55,6 +54,7 @@ def scaled_scenes(fandisk_tm):
     return out
 
 
+@pytest.mark.xla_numerics
 @pytest.mark.parametrize("scale", SCALES)
 def test_spawned_rays_never_hit_the_surface_they_leave_at_any_scale(scale, scaled_scenes):
     """The shadow-acne failure: a ray started at a computed hit point re-hits its own
@@ -70,6 +70,7 @@ def test_spawned_rays_never_hit_the_surface_they_leave_at_any_scale(scale, scale
     assert not np.asarray(jc.any_hit(bvh, new))[~hit].any()  # misses spawn empty rays
 
 
+@pytest.mark.xla_numerics
 def test_fixed_epsilon_self_hits_at_large_scale_where_spawn_does_not(scaled_scenes):
     """The classic `tmin = 1e-4` epsilon (trimesh/pyembree users' fix): at 1e6 the hit
     point's rounding error (~0.06) dwarfs it and the rays hit their own triangle."""
@@ -81,6 +82,7 @@ def test_fixed_epsilon_self_hits_at_large_scale_where_spawn_does_not(scaled_scen
     assert ((naive == prim) & hit).sum() > 50
 
 
+@pytest.mark.xla_numerics
 def test_spawn_offset_is_tiny_and_on_the_side_the_direction_points_to(scaled_scenes):
     for scale in SCALES:
         mesh, bvh, rays, hits, w, nrm = scaled_scenes[scale]
@@ -100,6 +102,7 @@ def test_spawn_offset_is_tiny_and_on_the_side_the_direction_points_to(scaled_sce
         assert np.all(np.asarray(new.tmin)[~hit] > np.asarray(new.tmax)[~hit])
 
 
+@pytest.mark.xla_numerics
 def test_spawn_without_accel_is_the_documented_weaker_fallback(scaled_scenes):
     """Without accel (no normal known), directions well away from the surface are
     safe; grazing ones are not guaranteed (documented)."""
@@ -112,13 +115,27 @@ def test_spawn_without_accel_is_the_documented_weaker_fallback(scaled_scenes):
         assert int((again == prim)[steep].sum()) == 0, scale
 
 
-def test_spawn_float64(fandisk_tm):
-    with jax.enable_x64(True):
+_FLOAT64: dict = {}
+
+
+def _float64_scene(fandisk_tm):
+    """Fandisk at 1e6 in float64, 512 rays, their hits and spawn directions (built
+    once: the tests below share its compiled programs). Call inside enable_x64."""
+    if not _FLOAT64:
         rng = np.random.default_rng(2)
         mesh, rays = _primary(fandisk_tm, 1e6, rng, n=512, dtype=np.float64)
         bvh = jc.BVH.build(mesh)
         hits = jc.closest_hit(bvh, rays)
         w, _ = _directions(fandisk_tm.faces, mesh.vertices, np.asarray(hits.prim), rng)
+        _FLOAT64.update(mesh=mesh, bvh=bvh, rays=rays, hits=hits, w=w)
+    return _FLOAT64
+
+
+@pytest.mark.xla_numerics
+def test_spawn_float64(fandisk_tm):
+    with jax.enable_x64(True):
+        scene = _float64_scene(fandisk_tm)
+        bvh, rays, hits, w = scene["bvh"], scene["rays"], scene["hits"], scene["w"]
         new = jc.spawn(rays, hits, w, accel=bvh)
         assert new.origins.dtype == jnp.float64
         prim = np.asarray(hits.prim)
@@ -126,34 +143,77 @@ def test_spawn_float64(fandisk_tm):
         assert (prim >= 0).sum() > 200 and int(((again == prim) & (prim >= 0)).sum()) == 0
 
 
-@pytest.fixture(scope="module")
-def ico():
-    tm = trimesh.creation.icosphere(subdivisions=2)
-    return tm, jc.Mesh.from_trimesh(tm)
+def test_spawn_gradients_match_finite_differences(fandisk_tm):
+    """Gradients of the spawned origins with respect to the ray origins are those of the
+    hit point (the offset carries none): per ray, the 3x3 Jacobian from central
+    differences of spawn's output, float64, against jax.grad of a random weighting.
+    At 1e6 the hit points' coordinates are ~2e7 (rounding ~1e-8) and the triangles ~1e5
+    across; a step of 1 moves no hit by more than 1e-4 of its triangle (rays whose face
+    changes anyway are left out, per axis) and the offset and the one-ulp step away
+    change by at most ~1e-8, so each difference quotient is good to ~1e-7 of the
+    O(1 / cos) Jacobian: rtol 1e-6 with atol 1e-6."""
+    from jaxcast.rays import unchecked_rays
+
+    with jax.enable_x64(True):
+        scene = _float64_scene(fandisk_tm)
+        bvh, rays, w = scene["bvh"], scene["rays"], jnp.asarray(scene["w"])
+        o = np.asarray(rays.origins)
+        d = jnp.asarray(rays.directions)
+
+        def spawned(origins):
+            r = (unchecked_rays(origins, d) if isinstance(origins, jax.core.Tracer)
+                 else jc.Rays(origins, d))
+            h = jc.closest_hit(bvh, r)
+            return jc.spawn(r, h, w, accel=bvh).origins, h.prim
+
+        c = np.random.default_rng(5).normal(size=o.shape)
+        g = np.asarray(jax.grad(lambda x: jnp.sum(c * spawned(x)[0]))(jnp.asarray(o)))
+        prim = np.asarray(scene["hits"].prim)
+        hit = prim >= 0
+        assert np.isfinite(g).all()
+        np.testing.assert_array_equal(g[~hit], 0)  # misses: unchanged origins, no gradient
+        step = 1.0
+        compared = 0
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = step
+            (plus, prim_plus), (minus, prim_minus) = spawned(o + e), spawned(o - e)
+            column = (np.asarray(plus) - np.asarray(minus)) / (2 * step)  # J[:, k] per ray
+            same = hit & (np.asarray(prim_plus) == prim) & (np.asarray(prim_minus) == prim)
+            assert same.sum() > 0.9 * hit.sum()
+            np.testing.assert_allclose(g[same, k], np.sum(c * column, axis=1)[same], rtol=1e-6, atol=1e-6)
+            compared += int(same.sum())
+        assert compared > 600
 
 
-@pytest.mark.parametrize("kind", ["BruteForce", "Grid", "Octree", "BSP"])
-def test_spawn_with_other_accelerators(kind, ico):
-    """Row lookup by input face index works for every table layout (BSP: fragments)."""
-    tm, mesh = ico
-    accel = getattr(jc, kind).build(mesh)
+@pytest.mark.xla_numerics
+@pytest.mark.parametrize("kind", ["brute", "grid", "octree", "bsp"])
+def test_spawn_with_other_accelerators(kind):
+    """Row lookup by input face index works for every table layout (BSP: fragments).
+    On the contract suite's scene and in its batches of rays (conftest: its compiled
+    traversals serve here): 256 rays from inside the first of its two closed spheres."""
+    vertices, faces = two_spheres()
+    mesh = jc.Mesh(vertices.astype(np.float32), faces)
+    accel = dict(ACCELERATORS)[kind](mesh)
+    centre = np.array([-0.45, 0.0, 0.0])  # of the first sphere (radius >= 0.8)
     rng = np.random.default_rng(4)
-    o = rng.normal(size=(256, 3)) * 0.2  # inside the sphere
+    o = centre + rng.normal(size=(256, 3)) * 0.1
     d = rng.normal(size=(256, 3))
-    rays = jc.Rays(o, d)
-    hits = jc.closest_hit(accel, rays)
-    prim = np.asarray(hits.prim)
-    assert np.all(prim >= 0)
-    w, nrm = _directions(tm.faces, tm.vertices, prim, rng)
-    new = jc.spawn(rays, hits, w, accel=accel)
-    again = jc.closest_hit(accel, new)
-    assert int((np.asarray(again.prim) == prim).sum()) == 0
-    # Bouncing inside a closed mesh: the continuation never escapes.
-    inward = -np.asarray(rays.at(hits.t))  # towards the centre
-    bounce = jc.closest_hit(accel, jc.spawn(rays, hits, inward, accel=accel))
-    assert np.all(np.asarray(bounce.prim) >= 0)
+    for rays, _ in chunked_rays(o, d):
+        hits = jc.closest_hit(accel, rays)
+        prim = np.asarray(hits.prim)
+        assert np.all(prim >= 0)
+        w, nrm = _directions(faces, mesh.vertices, prim, rng)
+        new = jc.spawn(rays, hits, w.astype(np.float32), accel=accel)
+        again = jc.closest_hit(accel, new)
+        assert int((np.asarray(again.prim) == prim).sum()) == 0
+        # Bouncing inside a closed mesh: the continuation never escapes.
+        inward = (centre - np.asarray(rays.at(hits.t))).astype(np.float32)
+        bounce = jc.closest_hit(accel, jc.spawn(rays, hits, inward, accel=accel))
+        assert np.all(np.asarray(bounce.prim) >= 0)
 
 
+@pytest.mark.xla_numerics
 def test_spawn_is_jittable_vmappable_and_has_no_nan_gradients(fandisk_bvh, fandisk_rays):
     o, d = fandisk_rays
     o, d = o[:256].astype(np.float32), d[:256].astype(np.float32)
@@ -181,9 +241,9 @@ def test_spawn_is_jittable_vmappable_and_has_no_nan_gradients(fandisk_bvh, fandi
         return jnp.sum(jc.spawn(r, h, w, accel=fandisk_bvh).origins)
 
     g = jax.grad(loss)(jnp.asarray(o))
+    # No NaN, and none for misses; the values against finite differences:
+    # test_spawn_gradients_match_finite_differences.
     assert np.all(np.isfinite(np.asarray(g)))
-    # Hits: the gradient is that of the hit point o + t d, where t moves with o.
-    assert np.any(np.asarray(g)[hit] != 0)
     np.testing.assert_array_equal(np.asarray(g)[~hit], 0)
 
 

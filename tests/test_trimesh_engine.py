@@ -7,18 +7,16 @@ intersectors, and their cached BVHs, are shared between tests.
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 import trimesh
 from trimesh.ray.ray_triangle import RayMeshIntersector as NumpyEngine
 
+from conftest import float32_ambiguity
 from jaxcast.trimesh import RayMeshIntersector
-from reference import load_trimesh
-
-try:
-    from trimesh.ray.ray_pyembree import RayMeshIntersector as EmbreeEngine
-except Exception:  # embreex not installed
-    EmbreeEngine = None
+from jaxcast.testing import brute_force, hit_distances, load_trimesh
 
 
 def cavity_mesh() -> trimesh.Trimesh:
@@ -46,13 +44,23 @@ MESHES = {
 
 @pytest.fixture(scope="module")
 def engines():
-    """name -> (mesh, jaxcast engine, trimesh numpy engine, embree engine or None)."""
+    """name -> (mesh, jaxcast engine, trimesh numpy engine)."""
     out = {}
     for name, make in MESHES.items():
         mesh = make()
-        out[name] = (mesh, RayMeshIntersector(mesh), NumpyEngine(mesh),
-                     EmbreeEngine(mesh) if EmbreeEngine is not None else None)
+        out[name] = (mesh, RayMeshIntersector(mesh), NumpyEngine(mesh))
     return out
+
+
+@pytest.fixture(scope="module")
+def embree():
+    """trimesh's Embree engine class; a skip (allowed: an optional peer) only when
+    embreex is not installed: a broken install fails at the import."""
+    if importlib.util.find_spec("embreex") is None:
+        pytest.skip("optional peer not installed: embreex")
+    from trimesh.ray.ray_pyembree import RayMeshIntersector as EmbreeEngine
+
+    return EmbreeEngine
 
 
 def random_rays(mesh, n, seed):
@@ -63,6 +71,23 @@ def random_rays(mesh, n, seed):
     origins = c + dirs * r
     targets = c + rng.normal(size=(n, 3)) * 0.25 * mesh.extents
     return origins, targets - origins
+
+
+def probe_rays(mesh, seed, n_random=96, n_special=32):
+    """``n_random`` random rays, then ``n_special`` aimed from the same shell at vertices
+    and edge midpoints, exactly (a quarter of them) or off by 1e-7 to 1e-3 of the mesh
+    scale in a random direction: the rays on which float32 engines may differ, and their
+    close neighbours, on which they must not."""
+    origins, directions = random_rays(mesh, n_random + n_special, seed)
+    rng = np.random.default_rng(seed + 100)
+    features = np.vstack([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])
+    target = features[rng.choice(len(features), n_special, replace=len(features) < n_special)]
+    off = rng.normal(size=(n_special, 3))
+    off *= (10.0 ** rng.uniform(-7, -3, n_special) * mesh.scale / np.linalg.norm(off, axis=1))[:, None]
+    off[: n_special // 4] = 0
+    special = origins[n_random:]
+    directions[n_random:] = target + off - special
+    return origins, directions
 
 
 def ray_t(origins, directions, index_ray, locations):
@@ -82,39 +107,119 @@ def per_ray_distances(origins, directions, index_ray, locations, n, merge=None):
     return out
 
 
+def float32_scale(mesh, origins) -> float:
+    """Largest coordinate (mesh units) where a float32 engine rounds these inputs:
+    jaxcast's engine maps the mesh into a unit box centred at 1.5, trimesh's Embree
+    engine scales it uniformly (so its rounding is relative to the mesh's own
+    coordinates)."""
+    pts = np.vstack([mesh.vertices, origins])
+    lo, hi = mesh.bounds
+    extent = float((hi - lo).max())
+    mapped = float(np.abs((pts - (lo + hi) / 2) / extent + 1.5).max()) * extent
+    return max(mapped, float(np.abs(pts).max()))
+
+
+def first_hit_reference(mesh, origins, directions):
+    """float64 ``(t, face)`` of each ray's nearest hit and which rays are clear: their
+    nearest crossing is not within float32 rounding of an edge, a vertex, another
+    crossing or the origin (``conftest.float32_ambiguity``)."""
+    t, face, _, _ = brute_force(mesh.vertices, mesh.faces, origins, directions)
+    amb = float32_ambiguity(mesh.vertices, mesh.faces, origins, directions,
+                            coord_scale=float32_scale(mesh, origins))
+    clear = ~amb.closest
+    assert clear.mean() > 0.75, clear.mean()
+    assert clear[-24:].sum() >= 4, "no ray near a vertex or an edge is clear: nothing close compared"
+    assert (face[clear] >= 0).any() and (face[clear] < 0).any(), "hits and misses compared"
+    return t, face, clear
+
+
+def all_hits_reference(mesh, origins, directions):
+    """float64 faces crossed by each ray, nearest first (a list of arrays), and which
+    rays are clear: none of their crossings is within float32 rounding of an edge, a
+    vertex, another crossing or the origin."""
+    dist = hit_distances(mesh.vertices, mesh.faces, origins, directions)
+    faces = [np.flatnonzero(np.isfinite(row))[np.argsort(row[np.isfinite(row)])] for row in dist]
+    amb = float32_ambiguity(mesh.vertices, mesh.faces, origins, directions,
+                            coord_scale=float32_scale(mesh, origins))
+    clear = ~amb.crossings
+    assert clear.mean() > 0.75, clear.mean()
+    assert clear[-24:].sum() >= 4, "no ray near a vertex or an edge is clear: nothing close compared"
+    counts = np.array([f.size for f in faces])
+    assert (counts[clear] >= 2).any() and (counts[clear] == 0).any(), "crossings and misses compared"
+    return faces, clear
+
+
+def hits_by_ray(origins, directions, index_tri, index_ray, locations, n):
+    """Per ray: ``(faces, locations)`` sorted by distance."""
+    t = ray_t(origins, directions, index_ray, locations)
+    order = np.lexsort((t, index_ray))
+    tri, ray, loc = index_tri[order], index_ray[order], locations[order]
+    return [(tri[ray == i], loc[ray == i]) for i in range(n)]
+
+
 # The second repo mesh adds compiles but no new kind of case: slow only.
 MESH_PARAMS = [pytest.param(n, marks=pytest.mark.slow) if n in ("rocker-arm", "fandisk") else n
                for n in MESHES]
 
 
 @pytest.mark.parametrize("name", MESH_PARAMS)
-def test_first_hit_matches_trimesh_engines(engines, name):
-    mesh, ours, numpy_engine, embree_engine = engines[name]
-    origins, directions = random_rays(mesh, 96, seed=1)
+def test_first_hit_matches_float64_and_trimesh_engine(engines, name):
+    """96 random rays and 32 at or near vertices and edges: on every clear ray (at
+    least 75%; the random rays are nearly all clear), the face and the hit point of the
+    float64 reference and of trimesh's numpy engine (points to 1e-9 of the mesh scale:
+    both recompute them in float64 on the hit face's plane)."""
+    mesh, ours, numpy_engine = engines[name]
+    origins, directions = probe_rays(mesh, seed=1)
     first = ours.intersects_first(origins, directions)
-    assert first.shape == (96,) and first.dtype == np.int64
+    assert first.shape == (128,) and first.dtype == np.int64
+    t_ref, face_ref, clear = first_hit_reference(mesh, origins, directions)
+    np.testing.assert_array_equal(first[clear], face_ref[clear])
     reference = numpy_engine.intersects_first(origins, directions)
-    np.testing.assert_array_equal(first >= 0, reference >= 0)
-    # Same face, or (at an edge, where either face is right) the same distance.
-    _, ray_ours, loc_ours = ours.intersects_id(origins, directions, multiple_hits=False,
-                                               return_locations=True)
-    np.testing.assert_array_equal(ray_ours, np.flatnonzero(first >= 0))
-    t_ours = ray_t(origins, directions, ray_ours, loc_ours)
-    tri_ref, ray_ref, loc_ref = numpy_engine.intersects_id(origins, directions, multiple_hits=False,
-                                                           return_locations=True)
-    t_ref = ray_t(origins, directions, ray_ref, loc_ref)[np.argsort(ray_ref)]
-    np.testing.assert_allclose(t_ours, t_ref, rtol=1e-5, atol=1e-6 * mesh.scale)
-    assert np.mean(first == reference) > 0.95
-    if embree_engine is not None:
-        np.testing.assert_array_equal(first >= 0, embree_engine.intersects_first(origins, directions) >= 0)
+    np.testing.assert_array_equal(first[clear], reference[clear])
+    tri, ray, loc = ours.intersects_id(origins, directions, multiple_hits=False, return_locations=True)
+    np.testing.assert_array_equal(ray, np.flatnonzero(first >= 0))
+    np.testing.assert_array_equal(tri, first[ray])
+    sel = clear[ray]
+    np.testing.assert_allclose(ray_t(origins, directions, ray, loc)[sel], t_ref[ray][sel], rtol=1e-9)
+    want = origins[ray] + t_ref[ray][:, None] * directions[ray]
+    np.testing.assert_allclose(loc[sel], want[sel], rtol=0, atol=1e-9 * mesh.scale)
+    tri_r, ray_r, loc_r = numpy_engine.intersects_id(origins, directions, multiple_hits=False,
+                                                     return_locations=True)
+    by_ray = {int(i): p for i, p in zip(ray_r, loc_r)}
+    np.testing.assert_allclose(loc[sel], np.array([by_ray[int(i)] for i in ray[sel]]),
+                               rtol=0, atol=1e-9 * mesh.scale)
     np.testing.assert_array_equal(ours.intersects_any(origins, directions), first >= 0)
 
 
 @pytest.mark.parametrize("name", MESH_PARAMS)
-def test_multiple_hits_match_trimesh_engines(engines, name):
-    mesh, ours, numpy_engine, embree_engine = engines[name]
-    n = 96
-    origins, directions = random_rays(mesh, n, seed=2)
+def test_first_hit_matches_embree(engines, embree, name):
+    """The same 128 rays against trimesh's Embree engine: on every clear ray, Embree's
+    face is the float64 reference's and jaxcast's, and its hit point jaxcast's (1e-9 of
+    the mesh scale)."""
+    mesh, ours, _ = engines[name]
+    engine = embree(mesh)
+    origins, directions = probe_rays(mesh, seed=1)
+    _, face_ref, clear = first_hit_reference(mesh, origins, directions)
+    first = ours.intersects_first(origins, directions)
+    theirs = engine.intersects_first(origins, directions)
+    np.testing.assert_array_equal(theirs[clear], face_ref[clear])
+    np.testing.assert_array_equal(first[clear], theirs[clear])
+    n = len(origins)
+    ours_hits = hits_by_ray(origins, directions, *ours.intersects_id(
+        origins, directions, multiple_hits=False, return_locations=True), n)
+    their_hits = hits_by_ray(origins, directions, *engine.intersects_id(
+        origins, directions, multiple_hits=False, return_locations=True), n)
+    for i in np.flatnonzero(clear):
+        np.testing.assert_array_equal(ours_hits[i][0], their_hits[i][0], err_msg=f"ray {i}")
+        np.testing.assert_allclose(ours_hits[i][1], their_hits[i][1], rtol=0, atol=1e-9 * mesh.scale,
+                                   err_msg=f"ray {i}")
+
+
+@pytest.mark.parametrize("name", MESH_PARAMS)
+def test_multiple_hits_match_float64_and_trimesh_engine(engines, name):
+    mesh, ours, numpy_engine = engines[name]
+    origins, directions = probe_rays(mesh, seed=2)
+    n = len(origins)
     tri, ray, loc = ours.intersects_id(origins, directions, multiple_hits=True, return_locations=True)
     assert tri.dtype == np.int64 and ray.dtype == np.int64 and loc.shape == (tri.size, 3)
     # Grouped by ray, nearest first.
@@ -126,12 +231,19 @@ def test_multiple_hits_match_trimesh_engines(engines, name):
     tri_r, ray_r, loc_r = numpy_engine.intersects_id(origins, directions, multiple_hits=True,
                                                      return_locations=True)
     ref_t = per_ray_distances(origins, directions, ray_r, loc_r, n, merge=1e-9 * mesh.scale)
-    for i in range(n):
+    for i in range(96):  # the random rays
         assert ours_t[i].size == ref_t[i].size, f"ray {i}: {ours_t[i]} vs {ref_t[i]}"
         np.testing.assert_allclose(ours_t[i], ref_t[i], rtol=1e-5, atol=1e-6 * mesh.scale)
-    if embree_engine is not None:
-        _, ray_e = embree_engine.intersects_id(origins, directions, multiple_hits=True)
-        np.testing.assert_array_equal(np.bincount(ray, minlength=n), np.bincount(ray_e, minlength=n))
+    # On every clear ray: the float64 reference's faces in order, and the numpy
+    # engine's faces and hit points (both in float64 on the faces' planes).
+    faces_ref, clear = all_hits_reference(mesh, origins, directions)
+    ours_hits = hits_by_ray(origins, directions, tri, ray, loc, n)
+    their_hits = hits_by_ray(origins, directions, tri_r, ray_r, loc_r, n)
+    for i in np.flatnonzero(clear):
+        np.testing.assert_array_equal(ours_hits[i][0], faces_ref[i], err_msg=f"ray {i}")
+        np.testing.assert_array_equal(their_hits[i][0], faces_ref[i], err_msg=f"ray {i}")
+        np.testing.assert_allclose(ours_hits[i][1], their_hits[i][1], rtol=0, atol=1e-9 * mesh.scale,
+                                   err_msg=f"ray {i}")
     # intersects_location is intersects_id with locations, reordered.
     loc2, ray2, tri2 = ours.intersects_location(origins, directions)
     np.testing.assert_array_equal(tri2, tri)
@@ -139,8 +251,29 @@ def test_multiple_hits_match_trimesh_engines(engines, name):
     np.testing.assert_allclose(loc2, loc)
 
 
+@pytest.mark.parametrize("name", MESH_PARAMS)
+def test_multiple_hits_match_embree(engines, embree, name):
+    """Every crossing of the same 128 rays against trimesh's Embree engine (which casts
+    again from each hit): on every clear ray, the same faces in the same order as
+    jaxcast and the float64 reference, and the same hit points (1e-9 of the scale)."""
+    mesh, ours, _ = engines[name]
+    engine = embree(mesh)
+    origins, directions = probe_rays(mesh, seed=2)
+    n = len(origins)
+    faces_ref, clear = all_hits_reference(mesh, origins, directions)
+    ours_hits = hits_by_ray(origins, directions, *ours.intersects_id(
+        origins, directions, multiple_hits=True, return_locations=True), n)
+    their_hits = hits_by_ray(origins, directions, *engine.intersects_id(
+        origins, directions, multiple_hits=True, return_locations=True), n)
+    for i in np.flatnonzero(clear):
+        np.testing.assert_array_equal(their_hits[i][0], faces_ref[i], err_msg=f"ray {i}")
+        np.testing.assert_array_equal(ours_hits[i][0], their_hits[i][0], err_msg=f"ray {i}")
+        np.testing.assert_allclose(ours_hits[i][1], their_hits[i][1], rtol=0, atol=1e-9 * mesh.scale,
+                                   err_msg=f"ray {i}")
+
+
 def test_locations_lie_on_their_rays(engines):
-    mesh, ours, _, _ = engines["fandisk"]
+    mesh, ours, _ = engines["fandisk"]
     origins, directions = random_rays(mesh, 96, seed=3)
     loc, ray, tri = ours.intersects_location(origins, directions)
     assert ray.size > 50
@@ -169,8 +302,9 @@ def box_special_rays(mesh):
     return origins, c - origins
 
 
+@pytest.mark.xla_numerics
 def test_rays_through_box_edges_and_corners_hit(engines):
-    mesh, ours, _, _ = engines["box"]
+    mesh, ours, _ = engines["box"]
     origins, directions = box_special_rays(mesh)
     assert np.all(ours.intersects_first(origins, directions) >= 0)
     assert np.all(ours.intersects_any(origins, directions))
@@ -182,8 +316,9 @@ def test_rays_through_box_edges_and_corners_hit(engines):
     assert np.all(ours.intersects_first(o, d) >= 0)
 
 
+@pytest.mark.xla_numerics
 def test_box_edge_and_corner_crossings_counted_once(engines):
-    mesh, ours, numpy_engine, _ = engines["box"]
+    mesh, ours, numpy_engine = engines["box"]
     origins, directions = box_special_rays(mesh)
     n = len(origins)
     tri, ray = ours.intersects_id(origins, directions)
@@ -194,8 +329,9 @@ def test_box_edge_and_corner_crossings_counted_once(engines):
     assert np.bincount(ray_r, minlength=n).sum() > 2 * n
 
 
+@pytest.mark.xla_numerics
 def test_cylinder_axis_rays_hit_exactly_twice(engines):
-    mesh, ours, _, _ = engines["cylinder"]
+    mesh, ours, _ = engines["cylinder"]
     sections = 16
     radius = np.concatenate([[0.0], np.linspace(0.05, 0.95, 7)])  # apothem 0.98
     # Angles on the cap fan's radial edges and between them.
@@ -212,8 +348,9 @@ def test_cylinder_axis_rays_hit_exactly_twice(engines):
                                    np.tile([-1.0, 1.0], (n, 1)), atol=1e-12)
 
 
+@pytest.mark.xla_numerics
 def test_single_ray_same_as_in_batch(engines):
-    mesh, ours, _, _ = engines["fandisk"]
+    mesh, ours, _ = engines["fandisk"]
     origins, directions = random_rays(mesh, 64, seed=4)
     first = ours.intersects_first(origins, directions)
     tri, ray = ours.intersects_id(origins, directions)
@@ -224,8 +361,9 @@ def test_single_ray_same_as_in_batch(engines):
         np.testing.assert_array_equal(ray_i, 0)
 
 
+@pytest.mark.xla_numerics
 def test_contains_sphere_ground_truth(engines):
-    mesh, ours, _, _ = engines["icosphere"]
+    mesh, ours, _ = engines["icosphere"]
     rng = np.random.default_rng(5)
     dirs = rng.normal(size=(200, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -253,12 +391,13 @@ def winding_number(mesh, points):
     return np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
 
 
+@pytest.mark.xla_numerics
 def test_contains_where_the_first_ray_meets_vertices_and_edges(engines):
     """Points whose first containment ray passes (to rounding) through a vertex or an
     edge midpoint; ground truth from the winding number."""
     from jaxcast.query import CONTAINS_DIRECTIONS
 
-    mesh, ours, _, _ = engines["icosphere"]
+    mesh, ours, _ = engines["icosphere"]
     d = CONTAINS_DIRECTIONS[0] / np.linalg.norm(CONTAINS_DIRECTIONS[0])
     special = np.vstack([mesh.vertices, mesh.vertices[mesh.edges_unique].mean(axis=1)])[:120]
     points = np.vstack([special - 0.3 * d, special - 1.5 * d])[:256]
@@ -268,7 +407,7 @@ def test_contains_where_the_first_ray_meets_vertices_and_edges(engines):
 
 
 def test_cavity_is_outside(engines):
-    mesh, ours, _, _ = engines["cavity"]
+    mesh, ours, _ = engines["cavity"]
     points = np.array([[0.0, 0.0, 0.0], [0.1, -0.2, 0.3], [0.75, 0.0, 0.0], [0.0, -0.8, 0.1],
                        [1.5, 0.0, 0.0], [0.0, 0.0, -3.0]])
     np.testing.assert_array_equal(ours.contains_points(points), [False, False, True, True, False, False])
@@ -278,7 +417,7 @@ def test_cavity_is_outside(engines):
 
 
 def test_empty_inputs(engines):
-    _, ours, _, _ = engines["box"]
+    _, ours, _ = engines["box"]
     e = np.zeros((0, 3))
     tri, ray = ours.intersects_id(e, e)
     assert tri.shape == (0,) and ray.shape == (0,) and tri.dtype == ray.dtype == np.int64
@@ -332,7 +471,7 @@ def test_bvh_cached_and_rebuilt_when_mesh_changes():
 
 
 def test_bad_input_names_the_argument(engines):
-    _, ours, _, _ = engines["box"]
+    _, ours, _ = engines["box"]
     good = np.zeros((2, 3))
     with pytest.raises(ValueError, match="ray_origins"):
         ours.intersects_first(np.zeros((2, 2)), good)
