@@ -1,6 +1,7 @@
-"""BVH vs uniform grid vs octree: Mrays/s, build time, memory; grid-resolution and
-octree-depth sweeps. Prints markdown tables; draws PNGs into benchmarks/results/ when
-matplotlib is installed.
+"""BVH vs uniform grid vs octree: Mrays/s, build time, memory; closest points on every
+structure (BVH, grid, octree, brute force, BSP); grid-resolution and octree-depth
+sweeps. Prints markdown tables; draws PNGs into benchmarks/results/ when matplotlib is
+installed.
 
     python benchmarks/accelerators.py            # full: bunny + test meshes, 256x256 rays
     python benchmarks/accelerators.py --quick    # fandisk only, 128x128 rays, short sweeps
@@ -53,6 +54,41 @@ def measure(accel, rays, repeat: int = 2) -> tuple[float, float]:
     return first, rays.count / best / 1e6
 
 
+def measure_points(accel, points, repeat: int = 3) -> tuple[float, float]:
+    """``(compile + first run s, Mpoints/s of the median later run)`` of closest point."""
+    t0 = time.perf_counter()
+    jc.closest_point(accel, points).distance.block_until_ready()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jc.closest_point(accel, points).distance.block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return first, points.shape[0] / float(np.median(times)) / 1e6
+
+
+def points_table(quick: bool) -> str:
+    """Closest point on every structure: points uniform in a box 1.4x the mesh's."""
+    rows = []
+    n = 16384 if quick else 65536
+    for name, mesh in meshes(quick):
+        lo, hi = mesh.bounds()
+        c, h = (lo + hi) / 2, 0.7 * (hi - lo)
+        points = np.random.default_rng(0).uniform(c - h, c + h, (n, 3)).astype(np.float32)
+        faces = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+        builders = [("BVH", lambda: jc.BVH.build(mesh)), ("grid", lambda: jc.Grid.build(mesh)),
+                    ("octree", lambda: jc.Octree.build(mesh)),
+                    ("brute force", lambda: jc.BruteForce.build(mesh)),
+                    ("BSP", lambda: jc.BSP.build(faces))]
+        for label, build in builders:
+            if label in ("brute force", "BSP") and mesh.num_faces > 20_000:
+                continue  # sweeps of every face: minutes on the bunny
+            first, mpts = measure_points(build(), points)
+            rows.append((name, mesh.num_faces, label, n, f"{mpts:.4f}", f"{first:.1f}"))
+            print(rows[-1], file=sys.stderr, flush=True)
+    return table(["mesh", "tris", "structure", "points", "Mpoints/s", "first call s"], rows)
+
+
 def table(header, rows):
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
@@ -103,6 +139,8 @@ def main():
     print()
     print(table(["mesh", "tris", "structure", "shape", "Mrays/s", "build s", "MiB", "refs",
                  "first call s"], rows))
+    print("\n## closest point, every structure\n")
+    print(points_table(args.quick))
 
     sweep_mesh = meshes(True)[0][1]
     rays = camera_rays(sweep_mesh, size)

@@ -34,10 +34,9 @@ def _batch_sharding(batch: Any):
     one program that XLA partitions.
     """
     x = jax.tree_util.tree_leaves(batch)[0]
-    if isinstance(x, jax.core.Tracer):
-        sharding = getattr(jax.typeof(x), "sharding", None)
-    else:
-        sharding = getattr(x, "sharding", None)
+    if not isinstance(x, jax.Array):
+        return None  # NumPy input: on the default device
+    sharding = jax.typeof(x).sharding if isinstance(x, jax.core.Tracer) else x.sharding
     if not isinstance(sharding, jax.sharding.NamedSharding) or sharding.mesh.size < 2:
         return None
     spec = tuple(sharding.spec) + (None,) * 2

@@ -78,13 +78,13 @@ def _check(rays: Any, hits: Any, directions: Any, accel: Any, tmax: Any):
     if not isinstance(hits, Hits):
         raise ValueError(f"hits must be a jaxcast.Hits (from closest_hit), got {type(hits).__name__}")
     n = rays.count
-    for name in Hits._fields:
-        shape = tuple(getattr(hits, name).shape)
+    for name, field in hits._asdict().items():
+        shape = tuple(field.shape)
         if shape != (n,):
             raise ValueError(
                 f"hits.{name} must have shape ({n},) like the rays (one closest hit per ray; "
                 f"for all_hits, spawn per slot), got {shape}")
-    if not hasattr(directions, "shape"):
+    if not isinstance(directions, (np.ndarray, jax.Array)):
         directions = np.asarray(directions)
     if tuple(directions.shape) != (n, 3):
         raise ValueError(f"directions must have shape ({n}, 3), got {tuple(directions.shape)}")
@@ -103,7 +103,7 @@ def _check(rays: Any, hits: Any, directions: Any, accel: Any, tmax: Any):
         raise ValueError(
             f"accel must be a jaxcast accelerator (BVH, BruteForce, ...) or None, got "
             f"{type(accel).__name__}")
-    if not hasattr(tmax, "shape"):
+    if not isinstance(tmax, (np.ndarray, jax.Array)):
         tmax = np.asarray(tmax)
     if tmax.ndim > 1 or (tmax.ndim == 1 and tmax.shape[0] not in (1, n)):
         raise ValueError(f"tmax must be a scalar or have shape ({n},), got {tuple(tmax.shape)}")
