@@ -75,3 +75,25 @@ def pyplot():
         return None
     os.makedirs(RESULTS, exist_ok=True)
     return plt
+
+
+def moved(vertices, motion: tuple, theta, xp=np):
+    """Vertex positions ``(V, 3)`` moved by ``theta`` along a mesh motion: ``("translate",
+    direction)``, ``("scale", centre)`` (by ``1 + theta``) or ``("rotate", axis,
+    centre)`` (by ``theta`` radians); any other motion (the camera's) leaves them.
+    ``xp``: ``numpy`` (float64) or ``jax.numpy`` (the vertices' dtype, differentiable)."""
+    v = xp.asarray(vertices, np.float64) if xp is np else vertices
+    kind = motion[0]
+    if kind == "translate":
+        return v + theta * xp.asarray(motion[1], v.dtype)
+    if kind == "scale":
+        c = xp.asarray(motion[1], v.dtype)
+        return c + (1 + theta) * (v - c)
+    if kind == "rotate":
+        k = xp.asarray(np.asarray(motion[1], float) / np.linalg.norm(motion[1]), v.dtype)
+        c = xp.asarray(motion[2], v.dtype)
+        p = v - c
+        cos, sin = xp.cos(theta), xp.sin(theta)
+        return c + p * cos + xp.cross(k, p) * sin + k * (p @ k)[:, None] * (1 - cos)
+    return v
+

@@ -90,6 +90,8 @@ import time
 
 import numpy as np
 
+from common import moved
+
 _INSTALL_HINT = "pip install mitsuba karellen-llvm-core"
 
 
@@ -251,23 +253,6 @@ def _unit(v):
     return v / np.linalg.norm(v)
 
 
-def _moved_np(vertices, motion, theta):
-    """Vertex positions at θ (numpy, mesh motions only)."""
-    v = np.asarray(vertices, np.float64)
-    kind = motion[0]
-    if kind == "translate":
-        return v + theta * np.asarray(motion[1], np.float64)
-    if kind == "scale":
-        c = np.asarray(motion[1], np.float64)
-        return c + (1.0 + theta) * (v - c)
-    if kind == "rotate":
-        k, c = _unit(motion[1]), np.asarray(motion[2], np.float64)
-        p = v - c
-        return (c + p * np.cos(theta) + np.cross(k, p) * np.sin(theta)
-                + np.outer(p @ k, k) * (1.0 - np.cos(theta)))
-    raise ValueError(f"unknown motion {kind!r}")
-
-
 def _vec(a):
     a = [float(x) for x in a]
     return mi.Vector3f(a[0], a[1], a[2])
@@ -384,7 +369,7 @@ def finite_difference(vertices, faces, *, eye, target, up, fov_deg, width, heigh
             e = np.asarray(eye, np.float64) + s * np.asarray(motion[1], np.float64)
             params["sensor.to_world"] = _sensor_to_world(e, target, up)
         else:
-            params[_KEY] = mi.Float(_moved_np(vertices, motion, s).astype(np.float32).ravel())
+            params[_KEY] = mi.Float(moved(vertices, motion, s).astype(np.float32).ravel())
         params.update()
         values.append(_render_loss(scene, spp, seed, w)[0])
     return {"gradient": (values[0] - values[1]) / (2.0 * h), "value_plus": values[0],

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import BUNNY, RESULTS, machine  # noqa: E402
+from common import BUNNY, RESULTS, machine, moved  # noqa: E402
 
 import jaxcast as jc  # noqa: E402
 from jaxcast.testing import DATA_DIR  # noqa: E402
@@ -71,24 +71,6 @@ def unit_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
 
 def ramp(width: int, height: int) -> np.ndarray:
     return np.broadcast_to(np.linspace(0, 1, width), (height, width)).astype(np.float32)
-
-
-def moved(v0: jax.Array, motion: tuple, theta) -> jax.Array:
-    kind = motion[0]
-    if kind == "translate":
-        return v0 + theta * jnp.asarray(motion[1], v0.dtype)
-    if kind == "scale":
-        c = jnp.asarray(motion[1], v0.dtype)
-        return c + (1 + theta) * (v0 - c)
-    if kind == "rotate":
-        axis = np.asarray(motion[1], float) / np.linalg.norm(motion[1])
-        k = jnp.asarray(axis, v0.dtype)
-        c = jnp.asarray(motion[2], v0.dtype)
-        p = v0 - c
-        cos, sin = jnp.cos(theta), jnp.sin(theta)
-        rotated = (p * cos + jnp.cross(k, p) * sin + k * (p @ k)[:, None] * (1 - cos))
-        return c + rotated
-    return v0
 
 
 def camera(motion: tuple, theta, width: int, height: int) -> jc.Camera:
@@ -146,7 +128,7 @@ def part_silhouette(args, record) -> None:
                          background=(0, 0, 0))
         for mname, motion in MOTIONS.items():
             def loss(theta, key, spp, edge_samples):
-                v = moved(jnp.asarray(v0), motion, theta)
+                v = moved(jnp.asarray(v0), motion, theta, jnp)
                 out = jc.render(scene.refit(v), camera(motion, theta, size, size), spp=spp,
                                 key=key, edge_samples=edge_samples)
                 return jnp.sum(jnp.asarray(w) * out.alpha)
@@ -257,7 +239,7 @@ def part_cost(args, record) -> None:
     motion = MOTIONS["translate"]
 
     def loss(theta, key, edge_samples):
-        v = moved(jnp.asarray(v0), motion, theta)
+        v = moved(jnp.asarray(v0), motion, theta, jnp)
         out = jc.render(scene.refit(v), camera(motion, 0.0, size, size), spp=spp, key=key,
                         edge_samples=edge_samples)
         return jnp.sum(w * out.alpha)

@@ -35,7 +35,7 @@ import numpy as np
 
 __all__ = ["brute_force", "hit_distances", "all_hits_reference", "random_rays",
            "random_box_rays", "random_soup", "inside_points", "triangle_box_overlap",
-           "load_trimesh", "DATA_DIR", "closest_point", "closest_point_triangles",
+           "load_trimesh", "DATA_DIR", "float64_inputs", "closest_point", "closest_point_triangles",
            "winding_number"]
 
 
@@ -71,7 +71,9 @@ def _intersect(v0, e1, e2, o, d):
     return t, u, w, det
 
 
-def _prepare(vertices, faces, origins, directions, tmin, tmax):
+def float64_inputs(vertices, faces, origins, directions, tmin, tmax):
+    """``(vertices (V, 3), faces (F, 3), origins (N, 3), directions (N, 3), tmin (N,),
+    tmax (N,))`` as float64 arrays (``tmin``, ``tmax`` broadcast from scalars)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces).reshape(-1, 3)
     o = np.asarray(origins, np.float64).reshape(-1, 3)
@@ -79,6 +81,11 @@ def _prepare(vertices, faces, origins, directions, tmin, tmax):
     n = o.shape[0]
     tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n,))
     tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
+    return v, f, o, d, tmin, tmax
+
+
+def _prepare(vertices, faces, origins, directions, tmin, tmax):
+    v, f, o, d, tmin, tmax = float64_inputs(vertices, faces, origins, directions, tmin, tmax)
     v0, v1, v2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     return v0, v1 - v0, v2 - v0, o, d, tmin, tmax
 

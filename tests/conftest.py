@@ -58,7 +58,7 @@ import trimesh
 
 import jaxcast as jc
 from jaxcast._shapes import batch_bucket
-from jaxcast.testing import brute_force, load_trimesh, random_rays, random_soup
+from jaxcast.testing import brute_force, float64_inputs, load_trimesh, random_rays, random_soup
 
 N_RAYS = 1024  # one ray count for most tests, so compiled programs are shared
 
@@ -228,13 +228,8 @@ def float32_ambiguity(vertices, faces, origins, directions, tmin=0.0, tmax=np.in
     ``t`` and the largest over all sure crossings (0 where there is none), in units of
     the given directions.
     """
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces).reshape(-1, 3)
-    o = np.asarray(origins, np.float64).reshape(-1, 3)
-    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    v, f, o, d, tmin, tmax = float64_inputs(vertices, faces, origins, directions, tmin, tmax)
     n_rays = o.shape[0]
-    tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n_rays,))
-    tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n_rays,))
     length = np.linalg.norm(d, axis=1)
     unit = d / np.where(length > 0, length, 1)[:, None]
     m = float(coord_scale)
