@@ -1,5 +1,13 @@
 """How queries are dispatched: per-accelerator traversal views kept while the
-accelerator lives, and per-device execution of rays sharded along the ray axis.
+accelerator lives, eager batches split over the machine's cores, and per-device
+execution of rays sharded along the ray axis.
+
+An eager (concrete) batch on one device of at least ``2 * MIN_ROWS_PER_THREAD`` rows
+is cut into equal slices, one per core (:func:`num_threads`), run from as many threads
+at once: XLA's CPU runtime otherwise keeps about one core busy per program. Inside a
+caller's ``jit`` the query is one program; to use several cores there, split the
+batch over host devices (``jax.config.update("jax_num_cpu_devices", n)`` before JAX
+starts) and shard it along its leading axis.
 
 Sharded rays run under ``shard_map``: each device traverses its own rays with the
 accelerator's traversal arrays replicated (once per accelerator and mesh), and results
@@ -10,16 +18,23 @@ devices first, so each device gets its share of the busy part of an image.
 from __future__ import annotations
 
 import functools
+import os
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .._shapes import batch_bucket, pad_rows_with_last
 from ..accel.base import Accelerator
 
-__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive"]
+__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads",
+           "MIN_ROWS_PER_THREAD"]
+
+# Fewest rows a thread is given: a slice should fill the lane pool many times over.
+MIN_ROWS_PER_THREAD = 1 << 14
 
 
 def _batch_sharding(batch: Any):
@@ -110,8 +125,13 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
     split = _batch_sharding(batch)
     if split is None:
         count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+        if is_traced(batch):
+            return impl(accel, batch, **static)
+        threads = min(num_threads(), count // MIN_ROWS_PER_THREAD)
+        if threads > 1:
+            return _threaded(impl, accel, batch, pad, threads, static)
         size = batch_bucket(count)
-        if is_traced(batch) or size == count:
+        if size == count:
             return impl(accel, batch, **static)
         out = impl(accel, pad(batch, size), **static)
         return jax.tree_util.tree_map(lambda x: x[:count], out)
@@ -126,6 +146,36 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
     if isinstance(mesh, jax.sharding.AbstractMesh):  # traced batch: shard_map replicates
         return fn(accel, batch)
     return fn(_replicated(original, accel, mesh), batch)
+
+
+def num_threads() -> int:
+    """Threads an eager query on one device is split over: ``JAXCAST_NUM_THREADS`` if
+    set, else the cores this process may run on."""
+    value = os.environ.get("JAXCAST_NUM_THREADS")
+    if value:
+        return max(int(value), 1)
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}  # by thread count, made on first use
+
+
+def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> Any:
+    """``impl`` over ``threads`` equal slices of a concrete batch (the last padded by
+    ``pad``), one compiled program run from that many threads at once (XLA releases
+    the GIL while a program runs), results joined in row order: bit for bit the answer
+    of one call, since each row's answer does not depend on the others."""
+    count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    size = batch_bucket(-(-count // threads))
+    parts = []
+    for start in range(0, count, size):
+        part = jax.tree_util.tree_map(lambda x: x[start:start + size], batch)
+        parts.append(pad(part, size) if count - start < size else part)
+    pool = _POOLS.get(len(parts))
+    if pool is None:
+        pool = _POOLS[len(parts)] = ThreadPoolExecutor(len(parts), thread_name_prefix="jaxcast")
+    outs = list(pool.map(lambda part: impl(accel, part, **static), parts))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:count], *outs)
 
 
 _REPLICAS: dict[tuple[int, Any], Any] = {}
