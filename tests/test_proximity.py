@@ -1,6 +1,6 @@
 """Point queries (closest point, distance, signed distance, and contains near the
 surface) against float64 NumPy references: brute-force closest points and winding
-numbers from tests/reference.py."""
+numbers from jaxcast.testing."""
 
 from __future__ import annotations
 
