@@ -28,8 +28,8 @@ if TYPE_CHECKING:  # the protocol lives with the queries, which import this modu
     from ..query.accumulators import Accumulator
 
 __all__ = ["Accelerator", "is_accelerator", "BuildInfo", "test_triangles",
-           "triangle_distance", "gather_rows", "select_lanes", "array_bytes", "check_int",
-           "check_choice", "check_build_mesh", "check_refit_vertices", "accepts_meshes",
+           "triangle_distance", "gather_rows", "select_lanes", "array_bytes",
+           "check_build_mesh", "check_refit_vertices", "accepts_meshes",
            "PointTraversal", "point_triangle_distance2", "REQUIRED_METHODS"]
 
 

@@ -12,8 +12,9 @@ import jax.numpy as jnp
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_int,
-                   check_refit_vertices, point_triangle_distance2, triangle_distance)
+from .._checks import check_int
+from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_refit_vertices,
+                   point_triangle_distance2, triangle_distance)
 
 __all__ = ["BruteForce", "sweep_rows"]
 

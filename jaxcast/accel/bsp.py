@@ -73,8 +73,9 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import (Accelerator, BuildInfo, array_bytes, check_int, gather_rows,
-                   point_triangle_distance2, test_triangles)
+from .._checks import check_int
+from .base import (Accelerator, BuildInfo, array_bytes, gather_rows, point_triangle_distance2,
+                   test_triangles)
 from .brute import sweep_rows
 from .stack import NO_NODE, read_slot, write_slot
 

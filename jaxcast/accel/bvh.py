@@ -38,9 +38,9 @@ from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
 from . import bvh_host
 from .bvh_device import build_device, tree_bounds
-from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_choice, check_int,
-                   check_refit_vertices, gather_rows, point_triangle_distance2,
-                   triangle_distance)
+from .._checks import check_choice, check_int
+from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_refit_vertices,
+                   gather_rows, point_triangle_distance2, triangle_distance)
 from .stack import NO_NODE, read_slot, write_slot
 
 __all__ = ["BVH"]

@@ -23,8 +23,9 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from .._shapes import pad_rows, table_bucket
 from ..geometry import TriangleTable
-from .base import (Accelerator, BuildInfo, array_bytes, check_choice, check_refit_vertices,
-                   gather_rows, point_triangle_distance2, test_triangles)
+from .._checks import check_choice
+from .base import (Accelerator, BuildInfo, array_bytes, check_refit_vertices, gather_rows,
+                   point_triangle_distance2, test_triangles)
 
 __all__ = ["OVERLAP_TESTS", "check_overlap", "scene_box", "listing_margin",
            "triangle_box_overlap", "list_cells", "CellListed"]

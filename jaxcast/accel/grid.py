@@ -72,7 +72,8 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows, select_lanes
+from .._checks import check_int
+from .base import BuildInfo, accepts_meshes, check_build_mesh, gather_rows, select_lanes
 from .cells import CellListed, check_overlap, list_cells, listing_margin, scene_box
 from .stack import NO_NODE, pop_within, read_slot, restart_counters, write_slot
 

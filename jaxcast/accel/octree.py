@@ -51,7 +51,8 @@ from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
 from .._shapes import stack_bucket
 from ..geometry import Mesh, TriangleTable, float_dtype
-from .base import BuildInfo, accepts_meshes, check_build_mesh, check_int, gather_rows
+from .._checks import check_int
+from .base import BuildInfo, accepts_meshes, check_build_mesh, gather_rows
 from .stack import NO_NODE, pop_within, read_slot, restart_counters
 from .cells import CellListed, check_overlap, listing_margin, scene_box, triangle_box_overlap
 

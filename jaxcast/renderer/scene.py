@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..accel.base import check_int
+from .._checks import check_int
 from ..kernels import check_kernel
 from .._pytree import pytree_dataclass, replace, static_field
 from ..accel.bvh import BVH
