@@ -11,7 +11,8 @@ import jaxcast as jc
 from jaxcast.query import dispatch
 from jaxcast.testing import random_rays
 
-ROWS = 1000  # not a multiple of the slice size: the last slice is padded
+# Three slices of N_RAYS rows (the suite's shared batch size), the last one padded.
+ROWS = 3000
 
 
 def _queries(bvh, rays, points):
@@ -31,7 +32,7 @@ def test_threaded_batches_equal_one_call_bit_for_bit(fandisk_bvh, fandisk, monke
     monkeypatch.setenv("JAXCAST_NUM_THREADS", "1")
     one = _queries(fandisk_bvh, rays, points)
     monkeypatch.setenv("JAXCAST_NUM_THREADS", "3")
-    monkeypatch.setattr(dispatch, "MIN_ROWS_PER_THREAD", 256)
+    monkeypatch.setattr(dispatch, "MIN_ROWS_PER_THREAD", 512)
     assert dispatch.num_threads() == 3
     split = _queries(fandisk_bvh, rays, points)
     for name in one:
