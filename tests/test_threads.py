@@ -1,5 +1,8 @@
-"""Eager batches split over threads (one slice per core) give, bit for bit, the answers
-of one call, for every query."""
+"""Eager batches split over threads (one slice per core) give the answers of one call,
+for every query: the same triangles, features and decisions exactly, and the same
+distances and barycentrics to within rounding (XLA compiles programs of different batch
+sizes into different instruction sequences, which may round differently in the last
+bits)."""
 
 from __future__ import annotations
 
@@ -23,8 +26,12 @@ def _queries(bvh, rays, points):
                 containment=jc.containment(bvh, points))
 
 
+# Rounding allowed on floats: this many ulps of the mesh's coordinate scale.
+ULPS = 16
+
+
 @pytest.mark.xla_numerics
-def test_threaded_batches_equal_one_call_bit_for_bit(fandisk_bvh, fandisk, monkeypatch):
+def test_threaded_batches_equal_one_call(fandisk_bvh, fandisk, monkeypatch):
     lo, hi = fandisk.bounds()
     o, d = random_rays(np.random.default_rng(5), lo, hi, ROWS)
     rays = jc.Rays(o, d)
@@ -35,7 +42,13 @@ def test_threaded_batches_equal_one_call_bit_for_bit(fandisk_bvh, fandisk, monke
     monkeypatch.setattr(dispatch, "MIN_ROWS_PER_THREAD", 512)
     assert dispatch.num_threads() == 3
     split = _queries(fandisk_bvh, rays, points)
+    tol = ULPS * np.finfo(np.float32).eps * float(np.abs(np.asarray(fandisk.vertices)).max())
     for name in one:
         for a, b in zip(jax.tree_util.tree_leaves(one[name]), jax.tree_util.tree_leaves(split[name])):
+            a, b = np.asarray(a), np.asarray(b)
             assert a.shape == b.shape, name
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+            if a.dtype.kind == "f":
+                np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b), err_msg=name)
+                np.testing.assert_allclose(a, b, rtol=0, atol=tol, err_msg=name)
+            else:  # which triangle, which mesh, hit or not, inside or not
+                np.testing.assert_array_equal(a, b, err_msg=name)

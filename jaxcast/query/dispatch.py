@@ -163,8 +163,10 @@ _POOLS: dict[int, ThreadPoolExecutor] = {}  # by thread count, made on first use
 def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> Any:
     """``impl`` over ``threads`` equal slices of a concrete batch (the last padded by
     ``pad``), one compiled program run from that many threads at once (XLA releases
-    the GIL while a program runs), results joined in row order: bit for bit the answer
-    of one call, since each row's answer does not depend on the others."""
+    the GIL while a program runs), results joined in row order. Each row's answer does
+    not depend on the others: the same triangles and decisions as one call, and the
+    same values to within rounding (a program of another batch size may round the last
+    bits differently, as between any two batch sizes)."""
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
     size = batch_bucket(-(-count // threads))
     parts = []
