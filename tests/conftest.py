@@ -47,6 +47,10 @@ if "JAXCAST_TEST_COMPILE_CACHE" not in os.environ:
     os.environ["JAXCAST_TEST_COMPILE_CACHE"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# pytest-xdist already runs one worker per core: eager queries split over threads inside
+# each worker would only oversubscribe the cores (tests/test_threads.py sets its own).
+os.environ.setdefault("JAXCAST_NUM_THREADS", "1")
+
 import jax  # noqa: E402  (after XLA_FLAGS: XLA reads them when JAX starts)
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAXCAST_TEST_COMPILE_CACHE"])
