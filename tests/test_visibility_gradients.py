@@ -120,16 +120,19 @@ def test_jvp_vjp_and_vmap_over_cameras_agree(square_scene):
         return jnp.sum(RAMP * jc.render(square_scene.refit(v), cam, spp=4, key=key,
                                         edge_samples=512).alpha)
 
-    reverse = jax.grad(loss)(0.0, 0.0)
-    _, forward = jax.jvp(lambda t: loss(t, 0.0), (0.0,), (1.0,))
+    # One program gives both derivatives, and serves every camera of the loop below.
+    both = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    reverse, camera = both(0.0, 0.0)
+    forward = jax.jit(lambda t: jax.jvp(lambda s: loss(s, 0.0), (t,), (1.0,))[1])(0.0)
     np.testing.assert_allclose(float(forward), float(reverse), rtol=1e-5)
     # The camera moving by -s moves the image as the mesh moving by +s does.
-    camera = jax.grad(loss, argnums=1)(0.0, 0.0)
     np.testing.assert_allclose(float(camera), float(reverse), rtol=0.02)
     shifts = jnp.array([0.0, 0.05])
-    batched = jax.vmap(jax.grad(loss), in_axes=(None, 0))(0.0, shifts)
-    for s, b in zip(shifts, batched):
-        np.testing.assert_allclose(float(b), float(jax.grad(loss)(0.0, s)), rtol=1e-4)
+    batched = jax.vmap(both, in_axes=(None, 0))(0.0, shifts)
+    for s, b_mesh, b_camera in zip(shifts, *batched):
+        alone = both(0.0, s)
+        np.testing.assert_allclose(float(b_mesh), float(alone[0]), rtol=1e-4)
+        np.testing.assert_allclose(float(b_camera), float(alone[1]), rtol=1e-4)
 
 
 @pytest.mark.xla_numerics
