@@ -52,3 +52,25 @@ def test_threaded_batches_equal_one_call(fandisk_bvh, fandisk, monkeypatch):
                 np.testing.assert_allclose(a, b, rtol=0, atol=tol, err_msg=name)
             else:  # which triangle, which mesh, hit or not, inside or not
                 np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_gradient_through_refit_runs_on_the_calling_thread(fandisk_bvh, fandisk, monkeypatch):
+    """Eager rays with an accelerator traced by ``grad`` (through refit) are not split
+    over threads, whose programs could not see the trace: the gradient is the one of a
+    single call."""
+    lo, hi = fandisk.bounds()
+    o, d = random_rays(np.random.default_rng(7), lo, hi, ROWS)
+    rays = jc.Rays(o, d)
+    v0 = np.asarray(fandisk.vertices)
+
+    def loss(v):
+        hits = jc.closest_hit(fandisk_bvh.refit(v), rays)
+        return jax.numpy.sum(jax.numpy.where(hits.hit, hits.t, 0.0))
+
+    monkeypatch.setenv("JAXCAST_NUM_THREADS", "1")
+    one = np.asarray(jax.grad(loss)(v0))
+    monkeypatch.setenv("JAXCAST_NUM_THREADS", "3")
+    monkeypatch.setattr(dispatch, "MIN_ROWS_PER_THREAD", 512)
+    split = np.asarray(jax.grad(loss)(v0))
+    assert np.any(one != 0)
+    np.testing.assert_array_equal(one, split)

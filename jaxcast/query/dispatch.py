@@ -127,7 +127,9 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
         count = jax.tree_util.tree_leaves(batch)[0].shape[0]
         if is_traced(batch):
             return impl(accel, batch, **static)
-        threads = min(num_threads(), count // MIN_ROWS_PER_THREAD)
+        # An accelerator traced by a caller's transformation (grad through refit) must
+        # stay on the thread that traces it.
+        threads = 1 if is_traced(accel) else min(num_threads(), count // MIN_ROWS_PER_THREAD)
         if threads > 1:
             return _threaded(impl, accel, batch, pad, threads, static)
         size = batch_bucket(count)
