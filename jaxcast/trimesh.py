@@ -55,7 +55,10 @@ on first use and cached on the intersector; the cache is keyed on the mesh's con
 hash (``mesh.__hash__``, as trimesh's own engines do), so editing the mesh's vertices
 or faces (or a primitive's parameters) rebuilds it. Rays are traced in chunks of at most
 :data:`CHUNK` and padded to a power of two (at least :data:`SMALLEST_CHUNK`), so calls
-with different ray counts reuse a handful of compiled programs and memory stays bounded.
+with different ray counts reuse a handful of compiled programs. Memory is that of the
+inputs, one chunk's hit slots and the hits found: ``intersects_id`` and
+``intersects_location`` with ``multiple_hits=True`` compact each chunk's hits before
+tracing the next, whatever ``max_hits``.
 """
 
 from __future__ import annotations
@@ -241,18 +244,19 @@ class RayMeshIntersector:
             index_tri = prim[index_ray].astype(np.int64)
             t_hit = t[index_ray]
         else:
-            t_all, prim_all = self._multi_hits(origins, unit, valid, int(max_hits))
-            index_ray, slot = np.nonzero(prim_all >= 0)
-            index_ray = index_ray.astype(np.int64)
-            index_tri = prim_all[index_ray, slot].astype(np.int64)
-            t_hit = t_all[index_ray, slot]
+            index_ray, index_tri, t_hit = self._multi_hits(origins, unit, valid, int(max_hits))
         if return_locations:
             return index_tri, index_ray, self._locations(origins, unit, index_ray, index_tri, t_hit)
         return index_tri, index_ray
 
     def _multi_hits(self, origins, unit, valid, max_hits: int):
-        """``(t, prim)`` of shape ``(n, max_hits)``; rays that fill a hit bucket are traced
-        again with the next one."""
+        """``(index_ray, index_tri, t)`` of every hit (up to ``max_hits`` per ray),
+        grouped by ray in ascending order, nearest first.
+
+        Rays go in chunks of :data:`CHUNK`; within a chunk, rays that fill a hit bucket
+        are traced again with the next one, and each chunk's hits are compacted before
+        the next chunk, so memory is that of one chunk's slots plus the hits found.
+        """
         n = origins.shape[0]
         sizes = [k for k in HIT_BUCKETS if k < max_hits] + [max_hits]
         sizes = sorted(set(min(k, max_hits) for k in sizes))
@@ -260,19 +264,26 @@ class RayMeshIntersector:
         # max_hits values share one compiled program; cut to max_hits afterwards.
         first = HIT_BUCKETS[0] if max_hits <= HIT_BUCKETS[0] else sizes[0]
         plan = [first] + [k for k in sizes if k > first]
-        t_out = np.full((n, max_hits), np.inf)
-        prim_out = np.full((n, max_hits), -1, np.int64)
-        todo = np.arange(n)
-        for k in plan:
-            t, prim = self._trace(lambda b, r, k=k: _multi(b, r, k), origins[todo], unit[todo], valid[todo])
-            keep = min(k, max_hits)
-            t_out[todo, :keep] = t[:, :keep]
-            prim_out[todo, :keep] = prim[:, :keep]
-            full = (prim[:, -1] >= 0) & (k < max_hits)
-            todo = todo[full]
-            if todo.size == 0:
-                break
-        return t_out, prim_out
+        rays_out, tri_out, t_out = [], [], []
+        for start in range(0, n, CHUNK):
+            todo = np.arange(start, min(start + CHUNK, n))
+            for k in plan:
+                t, prim = self._trace(lambda b, r, k=k: _multi(b, r, k), origins[todo], unit[todo], valid[todo])
+                full = (prim[:, -1] >= 0) & (k < max_hits)
+                # Rays that did not fill their slots are done: keep their hits. Each ray
+                # is done in exactly one bucket, so a stable sort by ray below keeps
+                # every ray's hits nearest first.
+                done_t, done_prim = t[~full, :max_hits], prim[~full, :max_hits]
+                row, slot = np.nonzero(done_prim >= 0)
+                rays_out.append(todo[~full][row])
+                tri_out.append(done_prim[row, slot].astype(np.int64))
+                t_out.append(done_t[row, slot].astype(np.float64))
+                todo = todo[full]
+                if todo.size == 0:
+                    break
+        index_ray = np.concatenate(rays_out).astype(np.int64)
+        order = np.argsort(index_ray, kind="stable")
+        return index_ray[order], np.concatenate(tri_out)[order], np.concatenate(t_out)[order]
 
     def intersects_location(self, ray_origins: Any, ray_directions: Any, multiple_hits: bool = True):
         """``(locations (h, 3) float64, index_ray (h,) int64, index_tri (h,) int64)``;

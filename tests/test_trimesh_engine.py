@@ -455,6 +455,39 @@ def test_max_hits_and_retrace_of_full_rays():
                                atol=1e-9)
 
 
+def test_multiple_hits_memory_is_bounded_by_the_hits(engines, monkeypatch):
+    """65,536 rays, an eighth of them through the box: ``intersects_id`` (``max_hits``
+    100) allocates a small fraction of dense ``(n, max_hits)`` float64 and int64 slots
+    (1,600 bytes per ray), and reports each crossing ray's two faces, bottom first.
+    Chunks of ``SMALLEST_CHUNK`` rays: the program the other tests compile."""
+    import tracemalloc
+
+    import jaxcast.trimesh
+
+    monkeypatch.setattr(jaxcast.trimesh, "CHUNK", jaxcast.trimesh.SMALLEST_CHUNK)
+    mesh, ours, _ = engines["box"]  # extents (1, 2, 3), centred at the origin
+    n = 1 << 16
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-2, 2, (n, 2))
+    # Keep rays off the box's side faces (at |x| = 0.5, |y| = 1) by 1e-3.
+    for axis, half in ((0, 0.5), (1, 1.0)):
+        near = np.abs(np.abs(xy[:, axis]) - half) < 1e-3
+        xy[near, axis] += np.sign(xy[near, axis]) * 2e-3
+    origins = np.column_stack([xy, np.full(n, -5.0)])
+    directions = np.tile([0.0, 0.0, 1.0], (n, 1))
+    tracemalloc.start()
+    try:
+        tri, ray = ours.intersects_id(origins, directions, max_hits=100)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 200 * n, f"{peak / n:.0f} bytes per ray"
+    through = (np.abs(xy[:, 0]) < 0.5) & (np.abs(xy[:, 1]) < 1.0)
+    np.testing.assert_array_equal(ray, np.repeat(np.flatnonzero(through), 2))
+    normals_z = mesh.face_normals[tri, 2]
+    assert np.all(normals_z[0::2] < -0.99) and np.all(normals_z[1::2] > 0.99)
+
+
 def test_bvh_cached_and_rebuilt_when_mesh_changes():
     mesh = trimesh.creation.box()
     ours = RayMeshIntersector(mesh)
