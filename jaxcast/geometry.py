@@ -21,7 +21,7 @@ import numpy as np
 from ._pytree import pytree_dataclass
 from ._shapes import pad_rows
 
-__all__ = ["Mesh", "Frame", "normalized", "load", "TriangleTable", "float_dtype", "default_scene_path", "as_one_mesh", "welded_ids",
+__all__ = ["Mesh", "Frame", "normalized", "load", "TriangleTable", "float_dtype", "default_scene_path", "as_one_mesh", "not_a_mesh_hint", "welded_ids",
            "face_normal", "unit_normal"]
 
 
@@ -49,14 +49,16 @@ class Mesh:
     Attributes:
       vertices: ``(V, 3)`` float positions.
       faces: ``(F, 3)`` int32 vertex indices; face ``f`` is ``(v0, v1, v2)``. A hit's
-        barycentrics ``u, v`` weight ``v1`` and ``v2``.
+        barycentrics ``u, v`` weight ``v1`` and ``v2``. Any integer dtype is accepted,
+        and so are floats holding whole values (cast to int32); other floats raise.
       vertex_normals: ``(V, 3)`` per-vertex normals for smooth (shading) normals, or
         ``None``. Any non-zero length; :func:`jaxcast.shading_normals` interpolates
         them with the hit's barycentrics and normalizes.
 
     ``Mesh(vertices, faces, vertex_normals=None)`` validates concrete input and raises
-    ``ValueError`` naming the offending argument: wrong shapes, no faces, non-finite
-    vertices or normals, face indices out of range. Vertices may be traced (inside
+    ``ValueError`` naming the offending argument (and the first offending rows): wrong
+    shapes, no faces, non-whole face values, non-finite vertices or normals, face
+    indices out of range. Vertices may be traced (inside
     ``jit``, only shapes are checked then); faces must be concrete, since builds read the
     topology on the host.
     """
@@ -129,11 +131,23 @@ def _validate_faces(faces: Any) -> np.ndarray:
     if faces.shape[0] == 0:
         raise ValueError("faces is empty: a mesh needs at least one triangle")
     if not np.issubdtype(faces.dtype, np.integer):
-        if np.issubdtype(faces.dtype, np.floating) and np.all(faces == np.round(faces)):
-            faces = faces.astype(np.int64)
-        else:
-            raise ValueError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
+        # Whole-valued floats (faces read from a float array or a text file) are cast.
+        if not np.issubdtype(faces.dtype, np.floating):
+            raise ValueError(f"faces must hold integer vertex indices (an integer array, or "
+                             f"floats with whole values), got dtype {faces.dtype}")
+        bad = np.flatnonzero(~np.all(faces == np.round(faces), axis=1))
+        if bad.size:
+            raise ValueError(f"faces must hold integer vertex indices (an integer array, or "
+                             f"floats with whole values): {bad.size} rows of the {faces.dtype} "
+                             f"faces hold other values, first at rows {_first_rows(bad)}")
+        faces = faces.astype(np.int64)
     return faces.astype(np.int32)
+
+
+def _first_rows(rows: np.ndarray, shown: int = 5) -> str:
+    """``rows``'s first few indices, for error messages: ``"3, 17, 40"`` or ``"3, 17, ..."``."""
+    text = ", ".join(str(int(r)) for r in rows[:shown])
+    return text + (", ..." if rows.size > shown else "")
 
 
 def _validate_normals(normals: Any, vertices: jax.Array) -> jax.Array:
@@ -148,6 +162,22 @@ def _validate_normals(normals: Any, vertices: jax.Array) -> jax.Array:
             raise ValueError("vertex_normals must be finite numbers")
         return jnp.asarray(n, vertices.dtype)
     return jnp.asarray(normals).astype(vertices.dtype)
+
+
+def not_a_mesh_hint(obj: Any) -> str:
+    """How to make a :class:`Mesh` of ``obj``, for the message of a build that got
+    something else: ``"; convert it with ..."`` (or ``""`` when there is no advice)."""
+    kind = type(obj)
+    module = kind.__module__ or ""
+    if module.startswith("trimesh"):
+        if hasattr(obj, "to_mesh"):  # a trimesh.Scene
+            return "; convert it with jc.Mesh.from_trimesh(scene.to_mesh())"
+        return "; convert it with jc.Mesh.from_trimesh(mesh)"
+    if module.startswith("open3d") and hasattr(Mesh, "from_open3d"):
+        return "; convert it with jc.Mesh.from_open3d(mesh)"
+    if isinstance(obj, np.ndarray) or hasattr(obj, "__array__"):
+        return "; wrap arrays with jc.Mesh(vertices, faces)"
+    return ""
 
 
 def as_one_mesh(meshes: Any, name: str = "mesh") -> tuple["Mesh", np.ndarray]:
@@ -170,12 +200,14 @@ def as_one_mesh(meshes: Any, name: str = "mesh") -> tuple["Mesh", np.ndarray]:
     if isinstance(meshes, Mesh):
         return meshes, np.array([0, meshes.num_faces], np.int32)
     if not isinstance(meshes, (list, tuple)):
-        raise ValueError(f"{name} must be a jaxcast.Mesh or a list of them, got {type(meshes).__name__}")
+        raise ValueError(f"{name} must be a jaxcast.Mesh or a list of them, got "
+                         f"{type(meshes).__name__}{not_a_mesh_hint(meshes)}")
     if not meshes:
         raise ValueError(f"{name} must hold at least one jaxcast.Mesh, got an empty list")
     for i, m in enumerate(meshes):
         if not isinstance(m, Mesh):
-            raise ValueError(f"{name}[{i}] must be a jaxcast.Mesh, got {type(m).__name__}")
+            raise ValueError(f"{name}[{i}] must be a jaxcast.Mesh, got {type(m).__name__}"
+                             f"{not_a_mesh_hint(m)}")
     face_counts = [m.num_faces for m in meshes]
     offsets = np.concatenate([[0], np.cumsum(face_counts)])
     if offsets[-1] >= 2**31:
@@ -213,8 +245,9 @@ def _validate_vertices(vertices: Any, faces: np.ndarray) -> jax.Array:
         if not np.issubdtype(v.dtype, np.number):
             raise ValueError(f"vertices must be numeric, got dtype {v.dtype}")
         if not np.all(np.isfinite(v)):
-            bad = int(np.count_nonzero(~np.isfinite(v).all(axis=1)))
-            raise ValueError(f"vertices must be finite: {bad} vertices hold NaN or inf")
+            bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
+            raise ValueError(f"vertices must be finite: {bad.size} vertices hold NaN or inf, "
+                             f"first at rows {_first_rows(bad)}")
         return jnp.asarray(v, dtype=dtype)
     return jnp.asarray(vertices).astype(dtype)
 

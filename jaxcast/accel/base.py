@@ -22,7 +22,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass, replace
 from .._checks import check_choice, check_int
-from ..geometry import Mesh, TriangleTable, as_one_mesh, is_concrete, welded_ids
+from ..geometry import Mesh, TriangleTable, as_one_mesh, is_concrete, not_a_mesh_hint, welded_ids
 
 if TYPE_CHECKING:  # the protocol lives with the queries, which import this module
     from ..query.accumulators import Accumulator
@@ -206,8 +206,8 @@ REQUIRED_METHODS = ("build", "traversal_init", "traversal_step", "traversal_acti
 def check_build_mesh(mesh: Any) -> Mesh:
     """A :class:`~jaxcast.Mesh` with concrete vertices, as host builds need."""
     if not isinstance(mesh, Mesh):
-        raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}; "
-                         "wrap arrays with jc.Mesh(vertices, faces)")
+        raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}"
+                         f"{not_a_mesh_hint(mesh) or '; wrap arrays with jc.Mesh(vertices, faces)'}")
     if isinstance(mesh.vertices, jax.core.Tracer):
         raise ValueError("mesh.vertices must be concrete to build; inside jit, use refit")
     return mesh
