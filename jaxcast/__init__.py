@@ -20,6 +20,8 @@ from .sensors import Lidar, LidarScan, intensity, point_cloud, range_image, scan
 from .geometry import Frame
 from .query.spawn import spawn
 from .renderer import Material, PointLight, Scene, render
+from . import data
+from .compilation import enable_compilation_cache
 
 __version__ = "0.1.0"
 
@@ -27,4 +29,4 @@ __all__ = ["Mesh", "load", "Rays", "unchecked_rays", "Camera", "BVH", "BruteForc
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
            "PointLight", "render", "hit_normals", "shading_normals", "Lidar", "LidarScan", "scan",
            "range_image", "point_cloud", "intensity", "ClosestPoint", "closest_point", "distance",
-           "signed_distance", "__version__"]
+           "signed_distance", "data", "enable_compilation_cache", "__version__"]

@@ -8,30 +8,16 @@ import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 TILE_RAYS = 1 << 16  # most rays per call; tiles of one image share a compiled program
 BUILTIN_VIEW = (-1.0, 0.45, -0.8)  # Spot faces -z: a three-quarter view of her face
-
-
-def _enable_compilation_cache() -> None:
-    """Reuse compiled programs across runs (JAX's persistent cache).
-
-    Only the ``jaxcast`` command turns it on: the setting is process-wide, so
-    ``main()`` called from Python leaves the caller's JAX configuration alone.
-    ``JAXCAST_CACHE_DIR`` picks the folder; ``JAXCAST_CACHE_DIR=off`` disables it.
-    """
-    import jax
-
-    cache = os.environ.get("JAXCAST_CACHE_DIR") or os.path.join(
-        os.path.expanduser("~"), ".cache", "jaxcast", "jax")
-    if cache == "off":
-        return
-    try:
-        os.makedirs(cache, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    except (OSError, AttributeError):  # read-only home or an older JAX: run uncached
-        pass
+#: ``--mode depth`` writes grey level 255 at the nearest hit and 38 (255 x 0.15) at the
+#: farthest, linear in the distance between; pixels that hit nothing are black.
+DEPTH_BACKGROUND = (0.0, 0.0, 0.0)
+#: ``--mode normals`` writes ``255 x (0.5 + 0.5 n)`` per channel; no hit is black (no
+#: unit normal maps there).
+NORMALS_BACKGROUND = (0.0, 0.0, 0.0)
 
 
 def _frame(mesh, width: int, height: int, fov_deg: float, view: tuple[float, float, float]):
@@ -46,32 +32,6 @@ def _frame(mesh, width: int, height: int, fov_deg: float, view: tuple[float, flo
     distance = radius / np.sin(fov / 2) * 1.05
     return jc.Camera.look_at(center + view_dir * distance, center, up=(0, 1, 0),
                              fov_deg=fov_deg, width=width, height=height)
-
-
-class _Progress:
-    """A one-line progress bar on stderr, only for renders that take a while."""
-
-    def __init__(self, total: int, label: str, stream=sys.stderr, after_s: float = 1.0):
-        self.total, self.label, self.stream = total, label, stream
-        self.start = time.perf_counter()
-        self.after_s = after_s
-        self.shown = False
-
-    def update(self, done: int) -> None:
-        elapsed = time.perf_counter() - self.start
-        if not self.shown and elapsed < self.after_s and done < self.total:
-            return
-        if not self.shown and done >= self.total and elapsed < self.after_s:
-            return
-        self.shown = True
-        frac = done / self.total
-        bar = "#" * int(30 * frac)
-        eta = elapsed / frac * (1 - frac) if frac > 0 else float("nan")
-        self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {elapsed:6.1f}s"
-                          f"  eta {eta:5.1f}s")
-        if done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
 
 
 def _mirror_ground(mesh, scale: float = 3.0):
@@ -146,7 +106,10 @@ def _render_tiles(scene, rays, profile: bool):
     # Equal tiles, the last one padded with empty rays (tmin > tmax: they miss at once
     # and spawn nothing).
     tile = chunk_rows(n, TILE_RAYS)
-    progress = _Progress(n, "render")
+    # Shown on stderr only when the render outlasts a second (and stderr is a terminal
+    # or a log: tqdm's own rules).
+    progress = tqdm(total=n, desc="render", unit="ray", unit_scale=True, delay=1.0,
+                    file=sys.stderr, leave=True, dynamic_ncols=True)
     parts: list = []
     counts = {e: 0 for e in EFFECTS}
     seconds: dict = {}
@@ -169,10 +132,16 @@ def _render_tiles(scene, rays, profile: bool):
         counts["primary"] -= tile - k
         for e, sec in stats.seconds.items():
             seconds[e] = seconds.get(e, 0.0) + sec
-        progress.update(min(start + tile, n))
+        progress.update(k)
         first_s = first_s if first_s is not None else time.perf_counter() - t1
+    progress.close()
     color, depth, normal = (jnp.concatenate(x) for x in zip(*parts))
     return color, depth, normal, counts, seconds, first_s, tile
+
+
+def linear_uint8(values: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] to 8-bit levels ``round(255 v)``: no sRGB transfer curve."""
+    return (np.clip(np.asarray(values, np.float64), 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 def render(args: argparse.Namespace) -> int:
@@ -188,11 +157,15 @@ def render(args: argparse.Namespace) -> int:
     color, depth, normal, counts, seconds, first_s, tile = _render_tiles(scene, rays, args.stats)
     cast_s = time.perf_counter() - t1
     hit = jnp.isfinite(depth)
-    if args.mode == "normals":
-        color = normal_colors(normal, hit, scene.background)
-    elif args.mode == "depth":
-        color = depth_colors(depth, hit, scene.background)
-    image = to_uint8(np.asarray(color).reshape(args.height, args.width, 3))
+    if args.mode == "shaded":
+        image = to_uint8(np.asarray(color).reshape(args.height, args.width, 3))
+    else:
+        # Normals and depth are data, not light: written linearly, without sRGB.
+        if args.mode == "normals":
+            color = normal_colors(normal, hit, NORMALS_BACKGROUND)
+        else:
+            color = depth_colors(depth, hit, DEPTH_BACKGROUND)
+        image = linear_uint8(np.asarray(color).reshape(args.height, args.width, 3))
     out_dir = os.path.dirname(os.path.abspath(args.output))
     os.makedirs(out_dir, exist_ok=True)
     Image.fromarray(image).save(args.output)
@@ -210,31 +183,80 @@ def render(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="jaxcast", description="Ray casting in JAX.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("render", help="render a mesh (or the built-in scene) to a PNG")
-    r.add_argument("mesh", nargs="?", help="mesh file trimesh can read (default: built-in Spot)")
-    r.add_argument("--width", type=int, default=640)
-    r.add_argument("--height", type=int, default=480)
-    r.add_argument("--output", "-o", default="render.png", help="PNG file to write")
-    r.add_argument("--mode", choices=["shaded", "normals", "depth"], default="shaded")
-    r.add_argument("--kernel", choices=["watertight", "moller"], default="watertight")
-    r.add_argument("--fov", type=float, default=40.0, help="vertical field of view, degrees")
+RENDER_DESCRIPTION = """\
+Render a mesh (default: the built-in Spot) to a PNG file, one ray per pixel through
+a pinhole camera that frames the whole mesh. The first run compiles the renderer's
+programs (a few seconds); they are kept in JAX's persistent compilation cache
+($JAXCAST_CACHE_DIR, default ~/.cache/jaxcast/jax; JAXCAST_CACHE_DIR=off disables it),
+so later runs at the same image size reuse them instead of compiling again.
+
+modes (--mode):
+  shaded   Lambert shading with point lights, shadows, optional ambient occlusion
+           and mirror ground; 8-bit sRGB.
+  normals  the hit's shading normal n as 255 * (0.5 + 0.5 n) per channel, linear
+           (no sRGB curve); pixels that hit nothing are black.
+  depth    distance from the eye, linear grey (no sRGB curve): 255 at the nearest
+           hit down to 38 at the farthest; pixels that hit nothing are black (0).
+
+Writes the PNG to --output (default ./render.png; folders are created) and prints
+one line of timings to stdout; a progress bar goes to stderr for renders that take
+more than a second."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxcast`` command's argument parser (``render`` is its one command)."""
+    parser = argparse.ArgumentParser(
+        prog="jaxcast", description="Ray casting in JAX: command-line tools.",
+        epilog="Run 'jaxcast render --help' for the options of render.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="command")
+    r = sub.add_parser("render", help="render a mesh (or the built-in scene) to a PNG file",
+                       description=RENDER_DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    r.add_argument("mesh", nargs="?",
+                   help="mesh file trimesh can read (OBJ, PLY, STL, GLB, ...; .gz unpacked); "
+                        "default: the built-in Spot (jaxcast.data.path('spot'))")
+    r.add_argument("--output", "-o", default="render.png", metavar="FILE.png",
+                   help="PNG file to write, its folder created if missing (default: %(default)s "
+                        "in the current directory)")
+    r.add_argument("--width", type=int, default=640, help="image width in pixels (default: %(default)s)")
+    r.add_argument("--height", type=int, default=480, help="image height in pixels (default: %(default)s)")
+    r.add_argument("--mode", choices=["shaded", "normals", "depth"], default="shaded",
+                   help="what the pixels show, see 'modes' above (default: %(default)s)")
+    r.add_argument("--kernel", choices=["watertight", "moller"], default="watertight",
+                   help="ray/triangle test: watertight (no leaks through shared edges) or "
+                        "Moller-Trumbore (default: %(default)s)")
+    r.add_argument("--fov", type=float, default=40.0, metavar="DEGREES",
+                   help="vertical field of view in degrees, in (0, 180) (default: %(default)s)")
     r.add_argument("--view", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                   help="direction from the mesh centre to the camera (default 0.55 0.35 1)")
-    r.add_argument("--leaf-size", type=int, default=4)
+                   help="direction from the mesh centre to the camera; the camera's up is +y "
+                        "(default: 0.55 0.35 1 for a mesh file, -1 0.45 -0.8 for Spot)")
+    r.add_argument("--leaf-size", type=int, default=4, metavar="N",
+                   help="most triangles per BVH leaf (default: %(default)s)")
     r.add_argument("--light", type=float, nargs=3, action="append", metavar=("X", "Y", "Z"),
-                   help="point light position (repeatable; default: one key light near the camera)")
+                   help="point light position in mesh coordinates, repeatable (default: one key "
+                        "light above and to the left of the camera); shaded mode only")
     r.add_argument("--intensity", type=float, default=None,
-                   help="intensity of every light (default: 0.7 x its squared distance to the scene centre)")
+                   help="intensity of every light (default: 0.7 x its squared distance to the "
+                        "scene centre, an irradiance of about 0.7 there)")
     r.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=True,
                    help="trace shadow rays toward each light (default: on)")
     r.add_argument("--ao", type=int, default=None, metavar="N",
                    help="ambient occlusion with N rays per visible point (default: off)")
-    r.add_argument("--mirror", action="store_true", help="add a mirror ground plane under the mesh")
+    r.add_argument("--mirror", action="store_true",
+                   help="add a mirror ground plane under the mesh (default: off)")
     r.add_argument("--stats", action="store_true",
-                   help="print rays traced and time per effect")
+                   help="also print rays traced and seconds per effect (default: off)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``jaxcast`` command with ``argv`` (default: ``sys.argv[1:]``).
+
+    Returns the exit status (0 on success); bad arguments exit with status 2 and a
+    message. JAX's configuration is left as it is: :func:`console_main`, the installed
+    command, also enables the persistent compilation cache.
+    """
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.width < 1 or args.height < 1:
         parser.error("--width and --height must be positive")
@@ -256,8 +278,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console_main() -> int:
-    """The ``jaxcast`` command: :func:`main` with JAX's persistent cache on."""
-    _enable_compilation_cache()
+    """The ``jaxcast`` command: :func:`main` with JAX's persistent compilation cache on
+    (:func:`jaxcast.enable_compilation_cache`)."""
+    from jaxcast.compilation import enable_compilation_cache
+
+    enable_compilation_cache()
     return main()
 
 

@@ -281,8 +281,10 @@ def load(path: str | os.PathLike, vertex_normals: bool | None = None, **kwargs: 
 
 
 def default_scene_path() -> str:
-    """Path of the built-in mesh (Keenan Crane's Spot, CC0), shipped in the package."""
-    return os.path.join(os.path.dirname(__file__), "data", "spot.obj.gz")
+    """Path of the built-in mesh (Keenan Crane's Spot, CC0): ``jaxcast.data.path("spot")``."""
+    from .data import path
+
+    return path("spot")
 
 
 @pytree_dataclass

@@ -7,7 +7,9 @@ import pytest
 import trimesh
 from PIL import Image
 
+import jaxcast as jc
 from jaxcast.cli import main
+from trimesh.ray.ray_triangle import RayMeshIntersector as NumpyEngine
 
 
 def test_render_builtin_scene_to_png(tmp_path, capsys):
@@ -24,15 +26,65 @@ def test_render_builtin_scene_to_png(tmp_path, capsys):
     assert "spot" in capsys.readouterr().out
 
 
-def test_render_user_mesh_depth(tmp_path):
+def test_render_user_mesh_depth_is_linear(tmp_path, monkeypatch):
+    """``--mode depth`` writes grey ``255 (1 - 0.85 x)``, ``x`` the distance scaled to
+    the hits' range (no sRGB curve), black where nothing is hit: checked against the
+    distances of trimesh's own ray engine on the command's camera rays. The progress
+    bar (tqdm) counts every pixel once."""
+    import jaxcast.cli
+    from jaxcast.cli import _frame
+
+    counted = []
+
+    class Recorded(jaxcast.cli.tqdm):
+        def update(self, n=1):
+            counted.append(n)
+            return super().update(n)
+
+    monkeypatch.setattr(jaxcast.cli, "tqdm", Recorded)
+    box = trimesh.creation.box()
     mesh = tmp_path / "box.obj"
-    trimesh.creation.box().export(mesh)
+    box.export(mesh)
     out = tmp_path / "box.png"
     assert main(["render", str(mesh), "--width", "16", "--height", "16", "--mode", "depth",
                  "--view", "1", "1", "1", "-o", str(out)]) == 0
+    assert sum(counted) == 16 * 16
     image = np.asarray(Image.open(out)).astype(int)
-    # Looking at a corner: the centre pixel (the nearest corner) is the brightest hit.
-    assert image[8, 8].sum() >= image[np.any(image != image[0, 0], axis=-1)].sum(axis=-1).max() - 30
+    assert np.all(image == image[..., :1])  # grey
+    rays = _frame(jc.Mesh.from_trimesh(box), 16, 16, 40.0, (1.0, 1.0, 1.0)).rays()
+    origins, directions = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
+    locations, index_ray, _ = NumpyEngine(box).intersects_location(origins, directions, multiple_hits=False)
+    t = np.full(len(origins), np.inf)
+    t[index_ray] = np.linalg.norm(locations - origins[index_ray], axis=1)
+    hit = np.isfinite(t)
+    assert 0.2 < hit.mean() < 0.9
+    x = (t[hit] - t[hit].min()) / (t[hit].max() - t[hit].min())
+    grey = image[..., 0].reshape(-1)
+    np.testing.assert_allclose(grey[hit], 255 * (1 - 0.85 * x), atol=1.5)
+    assert np.all(grey[~hit] == 0)
+
+
+def test_every_option_has_help_with_its_default():
+    """``--help`` of every command documents each option and states its default, and
+    render's help says where the image goes."""
+    import argparse
+
+    from jaxcast.cli import build_parser
+
+    parser = build_parser()
+    commands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0]
+    assert commands.choices
+    for name, sub in commands.choices.items():
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, (name, action.dest)
+            if action.option_strings:
+                assert "default" in action.help, (name, action.dest)
+        assert "default" in sub.format_help()
+    render_help = commands.choices["render"].format_help()
+    assert "render.png" in render_help and "--output" in render_help
+    assert "depth" in render_help and "linear" in render_help
 
 
 @pytest.mark.parametrize("argv", [
