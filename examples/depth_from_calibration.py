@@ -8,11 +8,11 @@ the 4x4 world-to-camera transform with camera axes x right, y down, z forward;
 the camera frame, what depth sensors report), not along the ray.
 
     python examples/depth_from_calibration.py                 # 640 x 480
-    python examples/depth_from_calibration.py --width 64 --height 48 --out depth-out
+    python examples/depth_from_calibration.py --width 64 --height 48 --out /some/folder
 
 Writes ``depth.png`` (16-bit, millimetres, 0 = no return: the format of RealSense,
 Kinect and Open3D depth images) and ``depth_preview.png`` (8-bit, near bright) to
-``--out`` (default: the current directory).
+``--out`` (default: ``examples/output/depth_from_calibration``).
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ import trimesh
 from PIL import Image
 
 import jaxcast as jc
+
+#: Default ``--out``: ``examples/output/depth_from_calibration`` next to this file (git-ignored).
+OUTPUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "output", "depth_from_calibration")
 
 
 def calibration(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -46,13 +49,13 @@ def calibration(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--out", default=".", help="folder to write into")
+    parser.add_argument("--width", type=int, default=640, help="pixels (default: %(default)s)")
+    parser.add_argument("--height", type=int, default=480, help="pixels (default: %(default)s)")
+    parser.add_argument("--out", default=OUTPUT, help="folder to write into (default: %(default)s)")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
 
-    spot = jc.load(jc.geometry.default_scene_path())
+    spot = jc.data.load("spot")
     floor = trimesh.creation.box((4.0, 0.02, 4.0))
     floor.apply_translation((0.0, float(np.asarray(spot.vertices)[:, 1].min()) - 0.01, 0.0))
     bvh = jc.BVH.build([spot, jc.Mesh.from_trimesh(floor)])

@@ -1,17 +1,17 @@
 """Recover a point light's position from a target image by gradient descent.
 
 A box on a ground slab is rendered with a light at a known position (the target);
-starting from a wrong guess, Adam (written out below; optax would do the same) moves
+starting from a wrong guess, Adam (optax, with a step size decaying 10x) moves
 the light to minimize the mean squared difference between the rendered and the target
 image. ``jax.value_and_grad`` differentiates through ``jc.render``: the gradient flows
 through the Lambert term (direction and inverse-square distance to the light); shadow
 visibility is boolean and contributes no gradient (see ``jaxcast.renderer.effects``).
 
     python examples/fit_light.py                      # 48 x 48, 300 steps, about a minute
-    python examples/fit_light.py --steps 20 --size 32 --out fit-out
+    python examples/fit_light.py --steps 20 --size 32 --out /some/folder
 
-Writes ``before.png``, ``after.png`` and ``target.png`` to ``--out`` (default: the
-current directory).
+Writes ``before.png``, ``after.png`` and ``target.png`` to ``--out`` (default:
+``examples/output/fit_light``). Needs optax: ``pip install -e ".[examples]"``.
 """
 
 from __future__ import annotations
@@ -23,11 +23,15 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import trimesh
 from PIL import Image
 
 import jaxcast as jc
 from jaxcast.renderer.shading import to_uint8
+
+#: Default ``--out``: ``examples/output/fit_light`` next to this file (git-ignored).
+OUTPUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "output", "fit_light")
 
 
 def make_scene() -> jc.Scene:
@@ -41,10 +45,11 @@ def make_scene() -> jc.Scene:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", type=int, default=48, help="image width = height")
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--lr", type=float, default=0.15, help="initial Adam step size (decays 10x over the run)")
-    parser.add_argument("--out", default=".", help="folder for the PNGs")
+    parser.add_argument("--size", type=int, default=48, help="image width = height (default: %(default)s)")
+    parser.add_argument("--steps", type=int, default=300, help="Adam steps (default: %(default)s)")
+    parser.add_argument("--lr", type=float, default=0.15,
+                        help="initial Adam step size, decaying 10x over the run (default: %(default)s)")
+    parser.add_argument("--out", default=OUTPUT, help="folder for the PNGs (default: %(default)s)")
     args = parser.parse_args(argv)
 
     scene = make_scene()
@@ -70,17 +75,16 @@ def main(argv=None) -> int:
     save("target.png", target)
     save("before.png", image_with_light(guess))
 
-    # Adam (Kingma and Ba 2015), by hand.
-    b1, b2, eps = 0.9, 0.999, 1e-8
-    m = v = jnp.zeros(3)
+    # The decay lets the light settle instead of orbiting the optimum.
+    schedule = optax.exponential_decay(args.lr, transition_steps=args.steps, decay_rate=0.1)
+    optimizer = optax.adam(schedule)
     position = guess
+    state = optimizer.init(position)
     t0 = time.perf_counter()
     for step in range(1, args.steps + 1):
         value, g = value_and_grad(position)
-        m = b1 * m + (1 - b1) * g
-        v = b2 * v + (1 - b2) * g * g
-        lr = args.lr * 0.1 ** ((step - 1) / args.steps)  # decay: settle instead of orbiting
-        position = position - lr * (m / (1 - b1 ** step)) / (jnp.sqrt(v / (1 - b2 ** step)) + eps)
+        updates, state = optimizer.update(g, state)
+        position = optax.apply_updates(position, updates)
         error = float(jnp.linalg.norm(position - true_position))
         print(f"step {step:3d}  loss {float(value):.3e}  light {np.round(np.asarray(position), 3)}"
               f"  |error| {error:.3f}  ({time.perf_counter() - t0:.1f} s)", flush=True)

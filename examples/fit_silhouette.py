@@ -16,13 +16,12 @@ vertices, so its ordinary derivative is zero: only the boundary (silhouette) ter
    the uniform graph Laplacian of the mesh's edges.
 
     python examples/fit_silhouette.py                 # 64 x 64, 4 views, 100 + 100 + 100 steps: 75-90 s on 2 CPU cores
-    python examples/fit_silhouette.py --size 32 --steps 60 --shape-steps 40 --views 2 --out fit-out
+    python examples/fit_silhouette.py --size 32 --steps 60 --shape-steps 40 --views 2 --out /some/folder
 
 Writes ``loss.png`` (loss and IoU curves of the three runs), ``views.png`` (per view:
 target, pose start, pose fits with and without edge samples, sphere, shape fit) and
 ``summary.json`` (start / final IoU of each run, steps, wall times) and ``shape.ply``
-(the deformed sphere) to ``--out``
-(default: ``fit-silhouette-out`` under the current directory).
+(the deformed sphere) to ``--out`` (default: ``examples/output/fit_silhouette``).
 
 IoU is the soft mask IoU ``sum(min(a, b)) / sum(max(a, b))``, averaged over the views,
 of alphas rendered with the target's key (so the target's pose scores exactly 1).
@@ -44,13 +43,15 @@ from PIL import Image, ImageDraw
 
 import jaxcast as jc
 
+#: Default ``--out``: ``examples/output/fit_silhouette`` next to this file (git-ignored).
+OUTPUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "output", "fit_silhouette")
 SPP = 4
 TARGET_KEY = 0  # seed of the target's (and every IoU evaluation's) pixel jitter
 
 
 def spot_vertices_faces() -> tuple[np.ndarray, np.ndarray]:
     """The bundled Spot, its bounding box centred at the origin, largest side 1."""
-    mesh = jc.load(jc.geometry.default_scene_path())
+    mesh = jc.data.load("spot")
     v = np.asarray(mesh.vertices, np.float64)
     lo, hi = v.min(0), v.max(0)
     v = (v - 0.5 * (lo + hi)) / (hi - lo).max()
@@ -218,7 +219,7 @@ def main(argv=None) -> int:
     parser.add_argument("--shape-lr", type=float, default=0.01, help="Adam step size of the vertex offsets")
     parser.add_argument("--smooth", type=float, default=10.0, help="weight of the Laplacian term")
     parser.add_argument("--every", type=int, default=10, help="report the IoU every this many steps")
-    parser.add_argument("--out", default="fit-silhouette-out", help="folder for the PNGs and summary.json")
+    parser.add_argument("--out", default=OUTPUT, help="folder for the PNGs and summary.json (default: %(default)s)")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     t_start = time.perf_counter()

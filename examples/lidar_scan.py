@@ -7,11 +7,11 @@ VLP-32) spins 1024 azimuth steps with 1 cm range noise and 2 % dropout, at three
 scanned in one ``vmap``-ed call.
 
     python examples/lidar_scan.py                       # 32 x 1024 beams, three poses
-    python examples/lidar_scan.py --beams 4 --azimuths 32 --out scan-out
+    python examples/lidar_scan.py --beams 4 --azimuths 32 --out /some/folder
 
 Writes ``lidar_scan.ply`` (world-frame points of all poses, coloured by intensity, via
 trimesh) and ``lidar_scan.png`` (the first pose's range image over a top view of the
-cloud) to ``--out`` (default: the current directory).
+cloud) to ``--out`` (default: ``examples/output/lidar_scan``).
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ from PIL import Image
 import jaxcast as jc
 
 ROOM = (10.0, 8.0, 3.0)  # metres; z is up (REP 103)
+#: Default ``--out``: ``examples/output/lidar_scan`` next to this file (git-ignored).
+OUTPUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "output", "lidar_scan")
 
 
 def make_meshes() -> list[jc.Mesh]:
@@ -38,7 +40,7 @@ def make_meshes() -> list[jc.Mesh]:
     table.apply_translation((2.0, 1.5, 0.375))
     pillar = trimesh.creation.cylinder(radius=0.3, height=ROOM[2], sections=32)
     pillar.apply_translation((-2.5, -1.5, ROOM[2] / 2))
-    spot = jc.load(jc.geometry.default_scene_path())
+    spot = jc.data.load("spot")
     # Spot is y-up and about 1 unit tall: stand her up (y -> z) at 0.8 m, on the floor.
     v = np.asarray(spot.vertices, np.float64)[:, [2, 0, 1]] * 0.8
     v += np.array([1.0, -2.0, 0.0]) - [0, 0, v[:, 2].min()]
@@ -76,10 +78,10 @@ def picture(image: np.ndarray, points: np.ndarray, values: np.ndarray, width: in
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--beams", type=int, default=32)
-    parser.add_argument("--azimuths", type=int, default=1024)
-    parser.add_argument("--max-range", type=float, default=12.0, help="metres")
-    parser.add_argument("--out", default=".", help="folder to write into")
+    parser.add_argument("--beams", type=int, default=32, help="lasers, -25 to +15 degrees (default: %(default)s)")
+    parser.add_argument("--azimuths", type=int, default=1024, help="steps per turn (default: %(default)s)")
+    parser.add_argument("--max-range", type=float, default=12.0, help="metres (default: %(default)s)")
+    parser.add_argument("--out", default=OUTPUT, help="folder to write into (default: %(default)s)")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
 

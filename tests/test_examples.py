@@ -76,3 +76,16 @@ def test_fit_light_example(tmp_path, capsys):
     before = np.abs(images["before"] - images["target"]).mean()
     after = np.abs(images["after"] - images["target"]).mean()
     assert before > 5 and after < 0.2 * before
+
+
+def test_every_example_writes_under_the_ignored_output_folder():
+    """Each example's ``--out`` defaults to its own folder in ``examples/output``,
+    which git ignores, so running an example from a clone leaves the tree clean."""
+    examples = sorted(f[:-3] for f in os.listdir(EXAMPLES) if f.endswith(".py") and not f.startswith("_"))
+    assert "lidar_scan" in examples
+    output = os.path.realpath(os.path.join(EXAMPLES, "output"))
+    for name in examples:
+        default = os.path.realpath(_load(name).OUTPUT)
+        assert os.path.dirname(default) == output, name
+    with open(os.path.join(EXAMPLES, os.pardir, ".gitignore")) as f:
+        assert "examples/output/" in f.read().split()
