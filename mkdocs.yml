@@ -1,0 +1,73 @@
+site_name: jaxcast
+site_description: Ray casting in JAX, with jit, vmap and grad
+docs_dir: docs
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+  palette:
+    scheme: default
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            docstring_style: google
+            # Docstrings list several parameters on one line ("tmin, tmax: ...") and
+            # give types in the signature's annotations or the prose.
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
+            show_root_heading: true
+            show_root_full_path: false
+            show_source: false
+            show_signature_annotations: false
+            separate_signature: true
+            members_order: source
+            filters: ["!^_"]
+            heading_level: 3
+validation:
+  links:
+    not_found: warn
+    anchors: warn
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts:
+      - Accelerators: accelerators.md
+      - Queries: queries.md
+      - Gradients: gradients.md
+      - Precision and robustness: precision.md
+      - Threads, devices and sharding: parallelism.md
+      - Compilation: compilation.md
+  - Guides:
+      - Scenes and normals: scenes.md
+      - Cameras: cameras.md
+      - LiDAR: lidar.md
+      - Point queries: point-queries.md
+      - Rendering and visibility gradients: rendering.md
+      - For trimesh users: trimesh.md
+      # Pages other branches add; each goes in the nav with its file:
+      # - For Open3D users: open3d.md
+      # - Occupancy: occupancy.md
+      # - Instances: instances.md
+  - Examples: examples.md
+  - Benchmarks:
+      - Speed and the accuracy price list: benchmarks.md
+      - Benchmark notes: benchmark-notes.md
+  - How it works: internals.md
+  - API reference: api.md
