@@ -26,6 +26,8 @@ plugins:
         python:
           paths: ["."]
           options:
+            extensions:
+              - docs/.griffe_roles.py:SphinxRolesToCode
             docstring_style: google
             # Docstrings list several parameters on one line ("tmin, tmax: ...") and
             # give types in the signature's annotations or the prose.
