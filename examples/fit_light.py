@@ -7,7 +7,7 @@ image. ``jax.value_and_grad`` differentiates through ``jc.render``: the gradient
 through the Lambert term (direction and inverse-square distance to the light); shadow
 visibility is boolean and contributes no gradient (see ``jaxcast.renderer.effects``).
 
-    python examples/fit_light.py                      # 48 x 48, 300 steps, about a minute
+    python examples/fit_light.py                      # 48 x 48, 300 steps: 17 s on 2 CPU cores
     python examples/fit_light.py --steps 20 --size 32 --out /some/folder
 
 Writes ``before.png``, ``after.png`` and ``target.png`` to ``--out`` (default:
