@@ -97,6 +97,38 @@ class Mesh:
         return cls(np.asarray(tm.vertices), np.asarray(tm.faces), normals)
 
     @classmethod
+    def from_open3d(cls, mesh: Any, vertex_normals: bool | None = None) -> "Mesh":
+        """Wrap an Open3D triangle mesh: ``open3d.t.geometry.TriangleMesh`` (on any
+        device) or the legacy ``open3d.geometry.TriangleMesh`` (vertices, faces and
+        normals are copied to the host).
+
+        ``vertex_normals``: ``None`` (default) keeps the vertex normals the mesh carries,
+        ``False`` keeps none, ``True`` requires them (``ValueError`` if it has none;
+        compute them first with ``mesh.compute_vertex_normals()``).
+        """
+        if vertex_normals not in (None, True, False):
+            raise ValueError(f"vertex_normals must be None, True or False, got {vertex_normals!r}")
+
+        def host(x):
+            x = x.cpu() if hasattr(x, "cpu") else x
+            return x.numpy() if hasattr(x, "numpy") else np.asarray(x)
+
+        if hasattr(mesh, "vertex") and hasattr(mesh, "triangle"):  # open3d.t.geometry
+            vertices, faces = host(mesh.vertex.positions), host(mesh.triangle.indices)
+            normals = host(mesh.vertex.normals) if "normals" in mesh.vertex else None
+        elif hasattr(mesh, "vertices") and hasattr(mesh, "triangles"):  # legacy open3d.geometry
+            vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+            normals = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None
+        else:
+            raise ValueError(
+                "mesh must be an open3d.t.geometry.TriangleMesh or open3d.geometry.TriangleMesh, "
+                f"got {type(mesh).__name__}")
+        if vertex_normals and normals is None:
+            raise ValueError("vertex_normals=True but the mesh has none; call "
+                             "mesh.compute_vertex_normals() first")
+        return cls(vertices, faces.astype(np.int64), None if vertex_normals is False else normals)
+
+    @classmethod
     def concatenate(cls, meshes: Any) -> "Mesh":
         """One mesh of all ``meshes`` (a list of :class:`Mesh`): vertices in list order,
         faces of mesh ``i`` after those of meshes ``0..i-1`` (indices shifted). Vertex
