@@ -12,7 +12,8 @@ from ._pytree import pytree_dataclass, replace, static_field, unchecked
 from ._checks import check_int
 from .geometry import float_dtype, is_concrete, normalized
 
-__all__ = ["Rays", "Camera", "unchecked_rays", "as_points", "EMPTY_TMIN", "EMPTY_TMAX", "RIGID_TOLERANCE"]
+__all__ = ["Rays", "Camera", "unchecked_rays", "as_points", "flat_points", "flat_rays", "unflatten",
+           "EMPTY_TMIN", "EMPTY_TMAX", "RIGID_TOLERANCE"]
 
 # A ray with nothing to find: ``tmin > tmax`` (an empty interval) misses everything
 # without a branch. Used for padding and for rays masked off.
@@ -37,46 +38,91 @@ def _xp(values: Any):
     return np if isinstance(values, np.ndarray) else jnp
 
 
+#: Offending entries an error message lists.
+SHOWN_FAULTS = 5
+
+
 @jax.jit
 def _count_and_first(bad: jax.Array):
-    return jnp.sum(bad, dtype=jnp.int32), jnp.argmax(bad)
+    return jnp.sum(bad, dtype=jnp.int32), jnp.nonzero(bad, size=SHOWN_FAULTS, fill_value=-1)[0]
 
 
-def _faults(bad: Any) -> tuple[int, int]:
-    """How many entries of the bool vector ``bad`` are set, and the first of them."""
+def _faults(bad: Any) -> tuple[int, list[int]]:
+    """How many entries of the bool array ``bad`` are set, and the flat indices of the
+    first :data:`SHOWN_FAULTS` of them."""
+    if not isinstance(bad, jax.Array):  # NumPy (a 0-d comparison gives a NumPy scalar)
+        bad = np.asarray(bad)
     if isinstance(bad, np.ndarray):
         rows = np.flatnonzero(bad)
-        return int(rows.size), int(rows[0]) if rows.size else -1
-    count, first = _count_and_first(bad)
-    return int(count), int(first)
+        return int(rows.size), [int(i) for i in rows[:SHOWN_FAULTS]]
+    count, first = _count_and_first(bad.reshape(-1))
+    return int(count), [int(i) for i in np.asarray(first) if i >= 0]
+
+
+def _which(count: int, first: list[int], shape: tuple) -> str:
+    """``"3 rays (first: 0, 5, 9)"``-style: where the faults are, as indices into the
+    batch ``shape`` (tuples when it has several axes)."""
+    if len(shape) <= 1:
+        where = ", ".join(str(i) for i in first)
+    else:
+        where = ", ".join(str(tuple(int(j) for j in np.unravel_index(i, shape))) for i in first)
+    more = ", ..." if count > len(first) else ""
+    return f"(first: {where}{more})"
 
 
 def as_points(name: str, x: Any) -> Any:
-    """``x`` checked as ``(N, 3)`` finite numbers (values only where concrete);
-    ``ValueError`` naming ``name`` otherwise. Returns ``x`` (NumPy for non-arrays)."""
+    """``x`` checked as ``(..., 3)`` finite numbers (values only where concrete);
+    ``ValueError`` naming ``name`` otherwise. Returns ``x`` (NumPy for non-arrays), its
+    shape kept (see :func:`flat_points`)."""
     if not isinstance(x, jax.Array):
         x = np.asarray(x)
-    if x.ndim != 2 or x.shape[-1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {tuple(x.shape)}")
+    if x.ndim < 1 or x.shape[-1] != 3:
+        hint = ("; for Open3D-style rays [ox oy oz dx dy dz] use jc.Rays.from_open3d(rays)"
+                if x.ndim >= 1 and x.shape[-1] == 6 else "")
+        raise ValueError(f"{name} must have shape (N, 3) or (..., 3), got {tuple(x.shape)}{hint}")
     if is_concrete(x):
         if not np.issubdtype(x.dtype, np.number):
             raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
         values = _values(x)
-        count, first = _faults(~_xp(values).isfinite(values).all(axis=1))
+        count, first = _faults(~_xp(values).isfinite(values).all(axis=-1))
         if count:
-            raise ValueError(
-                f"{name} must be finite: {count} rows hold NaN or inf (first: row {first})"
-            )
+            raise ValueError(f"{name} must be finite: {count} rows hold NaN or inf "
+                             f"{_which(count, first, x.shape[:-1])}")
     return x
 
 
-def _as_limit(name: str, x: Any, n: int) -> Any:
+def flat_points(name: str, x: Any) -> tuple[Any, tuple]:
+    """``x`` checked by :func:`as_points` and flattened to ``(N, 3)``, with its batch
+    shape ``(...)`` (give results their shape back with :func:`unflatten`)."""
+    x = as_points(name, x)
+    shape = tuple(x.shape[:-1])
+    return (x if x.ndim == 2 else x.reshape(-1, 3)), shape
+
+
+def flat_rays(rays: "Rays") -> tuple["Rays", tuple]:
+    """``rays`` flattened to ``(N,)`` rays, with their batch shape ``(...)``."""
+    shape = rays.shape
+    return (rays if len(shape) == 1 else rays.reshape(-1)), shape
+
+
+def unflatten(tree: Any, shape: tuple) -> Any:
+    """Every leaf of ``tree`` (leading axis ``N``, from a flattened batch) reshaped to
+    ``shape + leaf.shape[1:]``; a one-axis batch is returned as it is."""
+    if len(shape) == 1:
+        return tree
+    return jax.tree_util.tree_map(lambda a: a.reshape(tuple(shape) + a.shape[1:]), tree)
+
+
+def _as_limit(name: str, x: Any, shape: tuple) -> Any:
     if not isinstance(x, jax.Array) or (is_concrete(x) and x.size == 1):
         x = np.asarray(x)  # a scalar limit is broadcast where the rays live
-    if x.ndim == 0:
-        x = x.reshape(1)
-    if x.ndim != 1 or x.shape[0] not in (1, n):
-        raise ValueError(f"{name} must be a scalar or have shape ({n},), got {tuple(x.shape)}")
+    try:
+        fits = np.broadcast_shapes(tuple(x.shape), shape) == shape
+    except ValueError:
+        fits = False
+    if not fits:
+        raise ValueError(f"{name} must be a scalar or have shape {shape} (or one that "
+                         f"broadcasts to it), got {tuple(x.shape)}")
     if is_concrete(x):
         values = _values(x)
         if bool(_xp(values).isnan(values).any()):
@@ -84,20 +130,21 @@ def _as_limit(name: str, x: Any, n: int) -> Any:
     return x
 
 
-def _along_rays(x: Any, dtype: np.dtype, n: int, origins: Any) -> jax.Array:
-    """Limit ``x`` (a host value of size 1 or N, or an array) as an ``(N,)`` array of
-    ``dtype``, placed like the rays' ray axis when it is a host value."""
+def _along_rays(x: Any, dtype: np.dtype, shape: tuple, origins: Any) -> jax.Array:
+    """Limit ``x`` (a host value that broadcasts to the batch ``shape``, or an array) as
+    a ``shape`` array of ``dtype``, placed like the rays' batch axes when it is a host
+    value."""
     if isinstance(x, jax.Array):
-        return jnp.broadcast_to(x.astype(dtype), (n,))
-    values = np.broadcast_to(np.asarray(x, dtype), (n,))
+        return jnp.broadcast_to(x.astype(dtype), shape)
+    values = np.broadcast_to(np.asarray(x, dtype), shape)
     if not _on_device(origins):
         return jnp.asarray(values)
     sharding = origins.sharding
     if isinstance(sharding, jax.sharding.NamedSharding):
-        spec = tuple(sharding.spec)[:1] or (None,)
+        spec = tuple(sharding.spec)[:len(shape)] or (None,)
         along = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec(*spec))
         # From a callback, so each process supplies only its own devices' entries.
-        return jax.make_array_from_callback((n,), along, lambda index: values[index])
+        return jax.make_array_from_callback(shape, along, lambda index: values[index])
     if len(sharding.device_set) == 1:
         return jax.device_put(values, sharding)
     return jnp.asarray(values)
@@ -108,14 +155,21 @@ class Rays:
     """A batch of rays ``origin + t * direction`` for ``t`` in ``[tmin, tmax]``.
 
     Attributes:
-      origins: ``(N, 3)``.
-      directions: ``(N, 3)``, any non-zero length (not normalized: ``t`` is measured in
-        units of the direction's length, as in trimesh and Embree).
-      tmin, tmax: ``(N,)``; scalars are broadcast.
+      origins: ``(N, 3)``, or any batch shape ``(..., 3)`` (an image's ``(H, W, 3)``).
+      directions: the same shape, any non-zero length (not normalized: ``t`` is measured
+        in units of the direction's length, as in trimesh, Embree and Open3D).
+      tmin, tmax: ``(N,)`` (the batch shape ``(...)``); scalars are broadcast.
+
+    Every query takes any batch shape: results come back shaped ``(...)`` (or
+    ``(..., k)``, ``(..., 3)``) like the rays. Inside, the batch is flattened (see
+    :meth:`reshape`), so an ``(H, W)`` batch costs what ``H * W`` rays cost.
+    Open3D's ``(..., 6)`` rows ``[ox oy oz dx dy dz]`` become rays with
+    :meth:`from_open3d`.
 
     The constructor raises ``ValueError`` naming the argument for: shapes other than
-    ``(N, 3)``, origins and directions of different ``N``, NaN or inf in origins or
-    directions, zero-length directions, NaN limits, ``tmin < 0`` and ``tmin > tmax``.
+    ``(..., 3)``, origins and directions of different batch shapes, NaN or inf in
+    origins or directions, zero-length directions, NaN limits, ``tmin < 0`` and
+    ``tmin > tmax`` (the messages name the first few offending rays).
     ``jax.Array`` inputs stay where they are: rays built from arrays sharded over
     devices (or processes) stay sharded, and scalar limits are broadcast with the same
     sharding along the ray axis. Values are checked on a host copy when this process
@@ -133,43 +187,68 @@ class Rays:
     def __init__(self, origins: Any, directions: Any, tmin: Any = 0.0, tmax: Any = jnp.inf):
         origins = as_points("origins", origins)
         directions = as_points("directions", directions)
-        n = origins.shape[0]
-        if directions.shape[0] != n:
+        shape = tuple(origins.shape[:-1])
+        if tuple(directions.shape[:-1]) != shape:
             raise ValueError(
-                f"origins and directions must have the same N, got {origins.shape[0]} and "
-                f"{directions.shape[0]}"
+                f"origins and directions must have the same N (batch shape), got {shape} and "
+                f"{tuple(directions.shape[:-1])}"
             )
         if is_concrete(directions):
             values = _values(directions)
-            count, first = _faults(~_xp(values).any(values != 0, axis=1))
+            count, first = _faults(~_xp(values).any(values != 0, axis=-1))
             if count:
-                raise ValueError(
-                    f"directions must be non-zero: {count} rows are zero vectors (first: row {first})"
-                )
-        tmin = _as_limit("tmin", tmin, n)
-        tmax = _as_limit("tmax", tmax, n)
+                raise ValueError(f"directions must be non-zero: {count} rows are zero vectors "
+                                 f"{_which(count, first, shape)}")
+        tmin = _as_limit("tmin", tmin, shape)
+        tmax = _as_limit("tmax", tmax, shape)
         if is_concrete(tmin) and is_concrete(tmax):
             lo, hi = _values(tmin), _values(tmax)
-            if bool((lo < 0).any()):
-                raise ValueError("tmin must be >= 0")
+            count, first = _faults(lo < 0)
+            if count:
+                raise ValueError(f"tmin must be >= 0: {count} entries are negative "
+                                 f"{_which(count, first, lo.shape)}")
             if isinstance(lo, np.ndarray) != isinstance(hi, np.ndarray):
                 # One spread over processes, the other a host value: compare on device.
                 host, dev = (lo, hi) if isinstance(lo, np.ndarray) else (hi, lo)
-                host = jax.device_put(host, dev.sharding) if host.size == n else host.item()
+                host = jax.device_put(host, dev.sharding) if host.shape == dev.shape else host.item()
                 lo, hi = (host, dev) if isinstance(lo, np.ndarray) else (dev, host)
-            if bool((lo > hi).any()):
-                raise ValueError("tmin must be <= tmax for every ray")
+            bad = lo > hi
+            count, first = _faults(bad)
+            if count:
+                raise ValueError(f"tmin must be <= tmax for every ray: {count} rays have tmin > "
+                                 f"tmax {_which(count, first, tuple(bad.shape))}")
         dtype = float_dtype(origins, directions)
         for name, value in (("origins", origins), ("directions", directions)):
             # astype keeps a device array where it is (and how it is sharded).
             value = value.astype(dtype) if isinstance(value, jax.Array) else jnp.asarray(value, dtype)
             object.__setattr__(self, name, value)
-        object.__setattr__(self, "tmin", _along_rays(tmin, dtype, n, self.origins))
-        object.__setattr__(self, "tmax", _along_rays(tmax, dtype, n, self.origins))
+        object.__setattr__(self, "tmin", _along_rays(tmin, dtype, shape, self.origins))
+        object.__setattr__(self, "tmax", _along_rays(tmax, dtype, shape, self.origins))
+
+    @classmethod
+    def from_open3d(cls, rays: Any, tmin: Any = 0.0, tmax: Any = jnp.inf) -> "Rays":
+        """Rays from Open3D's ``(..., 6)`` rows ``[ox, oy, oz, dx, dy, dz]`` (NumPy, JAX,
+        or an ``open3d.core.Tensor``, as ``RaycastingScene.create_rays_pinhole`` makes),
+        validated like the constructor; the batch shape ``(...)`` is kept. ``t`` keeps
+        Open3D's unit: the length of each direction."""
+        if type(rays).__module__.startswith("open3d"):
+            rays = rays.cpu().numpy() if hasattr(rays, "cpu") else rays.numpy()
+        if not isinstance(rays, jax.Array):
+            rays = np.asarray(rays)
+        if rays.ndim < 1 or rays.shape[-1] != 6:
+            raise ValueError(f"rays must have shape (..., 6) (rows ox oy oz dx dy dz), got "
+                             f"{tuple(rays.shape)}")
+        return cls(rays[..., :3], rays[..., 3:], tmin, tmax)
+
+    @property
+    def shape(self) -> tuple:
+        """The batch shape ``(...)``: ``(N,)`` for a plain batch."""
+        return tuple(self.origins.shape[:-1])
 
     @property
     def count(self) -> int:
-        return int(self.origins.shape[0])
+        """How many rays: the product of :attr:`shape`."""
+        return int(np.prod(self.shape, dtype=np.int64))
 
     @property
     def dtype(self) -> np.dtype:
@@ -178,8 +257,16 @@ class Rays:
     def __len__(self) -> int:
         return self.count
 
+    def reshape(self, *shape: Any) -> "Rays":
+        """The same rays with batch shape ``shape`` (NumPy's rules, ``-1`` allowed);
+        ``rays.reshape(-1)`` is the flat batch. No re-validation."""
+        shape = tuple(shape[0]) if len(shape) == 1 and isinstance(shape[0], (tuple, list)) else shape
+        return replace(self, origins=self.origins.reshape(shape + (3,)),
+                       directions=self.directions.reshape(shape + (3,)),
+                       tmin=self.tmin.reshape(shape), tmax=self.tmax.reshape(shape))
+
     def __getitem__(self, index: Any) -> "Rays":
-        """Select rays (NumPy-style index on the ray axis); no re-validation."""
+        """Select rays (NumPy-style index on the batch axes); no re-validation."""
         return replace(
             self,
             origins=self.origins[index],
@@ -189,8 +276,8 @@ class Rays:
         )
 
     def at(self, t: jax.Array) -> jax.Array:
-        """``(N, 3)`` points ``origins + t * directions``."""
-        return self.origins + t[:, None] * self.directions
+        """``(..., 3)`` points ``origins + t * directions`` for ``t`` of the batch shape."""
+        return self.origins + t[..., None] * self.directions
 
 
 def _concrete_matrix(name: str, x: Any, shape: tuple) -> Any:
@@ -396,30 +483,34 @@ class Camera:
         return jnp.stack([column, row], axis=-1), z
 
     def rays_at(self, xy: jax.Array) -> Rays:
-        """Unit-length rays from the eye through image points ``xy`` ``(N, 2)``
-        (``(column, row)`` in pixels: ``(j + 0.5, i + 0.5)`` is pixel ``(i, j)``'s centre).
+        """Unit-length rays from the eye through image points ``xy`` ``(N, 2)`` or
+        ``(..., 2)`` (``(column, row)`` in pixels: ``(j + 0.5, i + 0.5)`` is pixel
+        ``(i, j)``'s centre); the rays' batch shape is ``xy``'s ``(...)``.
 
         Differentiable in ``xy`` and the camera. ``t`` of a hit is the distance from the eye.
         """
         dtype = jnp.result_type(xy, self.eye)
         k = self.K.astype(dtype)
-        y = (xy[:, 1].astype(dtype) - k[1, 2]) / k[1, 1]
-        x = (xy[:, 0].astype(dtype) - k[0, 2] - k[0, 1] * y) / k[0, 0]
+        y = (xy[..., 1].astype(dtype) - k[1, 2]) / k[1, 1]
+        x = (xy[..., 0].astype(dtype) - k[0, 2] - k[0, 1] * y) / k[0, 0]
         local = jnp.stack([x, y, jnp.ones_like(x)], axis=-1)
         directions = local @ self.rotation.astype(dtype).T
         directions = directions / jnp.linalg.norm(directions, axis=-1, keepdims=True)
         origins = jnp.broadcast_to(self.eye.astype(dtype), directions.shape)
         return unchecked_rays(origins, directions)
 
-    def rays(self) -> Rays:
-        """One unit-length ray per pixel centre, row-major (row 0 is the top of the image).
+    def rays(self, flat: bool = True) -> Rays:
+        """One unit-length ray per pixel centre, row-major (row 0 is the top of the image):
+        ``(H * W,)`` rays, or with ``flat=False`` an ``(H, W)`` batch, so every query's
+        results come back as images.
 
         ``t`` of a hit is then the distance from the eye.
         """
         dtype = self.eye.dtype
         column, row = jnp.meshgrid(jnp.arange(self.width, dtype=dtype) + 0.5,
                                    jnp.arange(self.height, dtype=dtype) + 0.5)
-        return self.rays_at(jnp.stack([column, row], axis=-1).reshape(-1, 2))
+        xy = jnp.stack([column, row], axis=-1)
+        return self.rays_at(xy.reshape(-1, 2) if flat else xy)
 
 
 def unchecked_rays(origins: jax.Array, directions: jax.Array, tmin: Any = 0.0,
@@ -428,16 +519,16 @@ def unchecked_rays(origins: jax.Array, directions: jax.Array, tmin: Any = 0.0,
     traced: inside ``jit`` :class:`Rays` checks only shapes anyway).
 
     Args:
-      origins: ``(N, 3)`` float array; its dtype is the rays' dtype.
-      directions: ``(N, 3)``, cast to that dtype.
-      tmin, tmax: scalars or ``(N,)``, broadcast. ``tmin`` may be negative here (a
+      origins: ``(N, 3)`` (or ``(..., 3)``) float array; its dtype is the rays' dtype.
+      directions: the same shape, cast to that dtype.
+      tmin, tmax: scalars or ``(N,)`` (the batch shape), broadcast. ``tmin`` may be negative here (a
         query that must see surfaces through its origin); ``tmin > tmax`` (see
         :data:`EMPTY_TMIN`) is a ray that misses.
 
     What bad values give is documented in :class:`Rays` (a NaN or zero ray misses).
     """
-    n = origins.shape[0]
+    shape = tuple(origins.shape[:-1])
     dtype = origins.dtype
     return unchecked(Rays, origins=origins, directions=directions.astype(dtype),
-                     tmin=jnp.broadcast_to(jnp.asarray(tmin, dtype), (n,)),
-                     tmax=jnp.broadcast_to(jnp.asarray(tmax, dtype), (n,)))
+                     tmin=jnp.broadcast_to(jnp.asarray(tmin, dtype), shape),
+                     tmax=jnp.broadcast_to(jnp.asarray(tmax, dtype), shape))

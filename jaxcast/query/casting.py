@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from .._shapes import pad_rows
-from ..rays import EMPTY_TMAX, EMPTY_TMIN, unchecked_rays
+from ..rays import EMPTY_TMAX, EMPTY_TMIN, flat_rays, unchecked_rays, unflatten
 from .accumulators import AnyAccumulator, ClosestAccumulator, KNearestAccumulator, coordinate_scale
 from .._checks import check_int
 from .driver import (DEFAULT_POOL_SIZE, check_query, check_rays,
@@ -85,39 +85,41 @@ def closest_hit(accel: Any, rays: Any, kernel: str = "watertight", *,
 
     Args:
       accel: an accelerator (:class:`jaxcast.BVH`, :class:`jaxcast.BruteForce`, ...).
-      rays: :class:`jaxcast.Rays` with ``N`` rays (``N = 0`` gives empty fields).
+      rays: :class:`jaxcast.Rays` with ``N`` rays (``N = 0`` gives empty fields), or
+        any batch shape ``(...)``.
       kernel: ``"watertight"`` (default) or ``"moller"``; see :mod:`jaxcast.kernels`.
       pool_size: lanes traced at once (static); see :func:`jaxcast.query.driver.trace`.
 
     Returns:
-      :class:`Hits` with ``(N,)`` fields; a miss has ``t = inf``, ``prim = -1``.
+      :class:`Hits` with ``(N,)`` fields (the rays' batch shape); a miss has ``t = inf``,
+      ``prim = -1``.
 
     Differentiable: ``t, u, v`` carry gradients to ray origins and directions and, via
     ``refit``, to vertex positions. Which triangle is hit is discrete: the gradient
     ignores the change of hit triangle at silhouettes and shared edges. A ray that is
     NaN inside ``jit`` (where it cannot be validated) misses.
     """
+    rays, shape = flat_rays(check_rays(rays))
     pool_size = check_query(accel, kernel, pool_size)
-    rays = check_rays(rays)
     if rays.count == 0:
-        return _empty_hits(compute_dtype(accel, rays), (0,))
-    return dispatch(_closest_hit, accel, rays, pad=_padded_rays, kernel=kernel,
-                    pool_size=pool_size)
+        return unflatten(_empty_hits(compute_dtype(accel, rays), (0,)), shape)
+    return unflatten(dispatch(_closest_hit, accel, rays, pad=_padded_rays, kernel=kernel,
+                              pool_size=pool_size), shape)
 
 
 def any_hit(accel: Any, rays: Any, kernel: str = "watertight", *,
             pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
-    """``(N,)`` bool: the ray hits something with ``tmin <= t <= tmax``.
+    """``(N,)`` bool (the rays' batch shape): the ray hits something with ``tmin <= t <= tmax``.
 
     Each ray stops traversal at its first hit (occlusion, shadow rays). Arguments as in
     :func:`closest_hit`.
     """
+    rays, shape = flat_rays(check_rays(rays))
     pool_size = check_query(accel, kernel, pool_size)
-    rays = check_rays(rays)
     if rays.count == 0:
-        return jnp.zeros((0,), bool)
-    return dispatch(_any_hit, accel, rays, pad=_padded_rays, kernel=kernel,
-                    pool_size=pool_size)
+        return jnp.zeros(shape, bool)
+    return unflatten(dispatch(_any_hit, accel, rays, pad=_padded_rays, kernel=kernel,
+                              pool_size=pool_size), shape)
 
 
 def all_hits(accel: Any, rays: Any, max_hits: int = 8, kernel: str = "watertight", *,
@@ -126,13 +128,13 @@ def all_hits(accel: Any, rays: Any, max_hits: int = 8, kernel: str = "watertight
 
     Args:
       accel: an accelerator (:class:`jaxcast.BVH`, :class:`jaxcast.BruteForce`, ...).
-      rays: :class:`jaxcast.Rays` with ``N`` rays.
+      rays: :class:`jaxcast.Rays` with ``N`` rays (or any batch shape ``(...)``).
       max_hits: slots per ray (static; the state and output grow with it).
       kernel: ``"watertight"`` (default) or ``"moller"``.
       pool_size: lanes traced at once (static).
 
     Returns:
-      :class:`Hits` with ``(N, max_hits)`` fields, nearest first; unused slots hold
+      :class:`Hits` with ``(N, max_hits)`` fields (``(..., max_hits)``), nearest first; unused slots hold
       ``t = inf, prim = -1, u = v = 0``. ``hits.hit.sum(-1)`` counts crossings (see
       :func:`count_hits`); a ray with all slots used may have more beyond the last.
 
@@ -151,18 +153,18 @@ def all_hits(accel: Any, rays: Any, max_hits: int = 8, kernel: str = "watertight
     Differentiable like :func:`closest_hit` (per slot). A NaN ray inside ``jit`` has no
     hits.
     """
+    rays, shape = flat_rays(check_rays(rays))
     pool_size = check_query(accel, kernel, pool_size)
-    rays = check_rays(rays)
     max_hits = check_int("max_hits", max_hits)
     if rays.count == 0:
-        return _empty_hits(compute_dtype(accel, rays), (0, max_hits))
-    return dispatch(_all_hits, accel, rays, pad=_padded_rays, max_hits=max_hits, kernel=kernel,
-                    pool_size=pool_size)
+        return unflatten(_empty_hits(compute_dtype(accel, rays), (0, max_hits)), shape)
+    return unflatten(dispatch(_all_hits, accel, rays, pad=_padded_rays, max_hits=max_hits,
+                              kernel=kernel, pool_size=pool_size), shape)
 
 
 def count_hits(accel: Any, rays: Any, max_hits: int = 32, kernel: str = "watertight", *,
                pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
-    """``(N,)`` int32: distinct surface crossings per ray in ``[tmin, tmax]``, counted
+    """``(N,)`` int32 (the rays' batch shape): distinct surface crossings per ray in ``[tmin, tmax]``, counted
     as in :func:`all_hits` and saturating at ``max_hits`` (a count equal to
     ``max_hits`` means "at least that many")."""
     return jnp.sum(all_hits(accel, rays, max_hits, kernel, pool_size=pool_size).hit, axis=-1,

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import float_dtype
-from ..rays import as_points, unchecked_rays
+from ..rays import flat_points, unchecked_rays, unflatten
 from .accumulators import coordinate_scale
 from .casting import all_hits_of
 from .._checks import check_int
@@ -99,22 +99,24 @@ def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "w
                 pool_size: int = DEFAULT_POOL_SIZE) -> Containment:
     """:func:`contains` with the points whose vote tied reported as ``undecided``.
 
-    Arguments as in :func:`contains`. Returns :class:`Containment` with ``(N,)`` fields.
+    Arguments as in :func:`contains`. Returns :class:`Containment` with ``(N,)`` fields
+    (the points' batch shape).
     """
     pool_size = check_query(accel, kernel, pool_size)
     max_hits = check_int("max_hits", max_hits)
-    points = as_points("points", points)
+    points, shape = flat_points("points", points)
     if points.shape[0] == 0:
-        return Containment(jnp.zeros((0,), bool), jnp.zeros((0,), bool))
+        return Containment(jnp.zeros(shape, bool), jnp.zeros(shape, bool))
     if not isinstance(points, jax.core.Tracer):
         points = jnp.asarray(points, jnp.result_type(float_dtype(points), accel.triangles.coords.dtype))
-    return dispatch(_containment_jit, with_normals(accel), points, max_hits=max_hits, kernel=kernel,
-                    pool_size=pool_size)
+    return unflatten(dispatch(_containment_jit, with_normals(accel), points, max_hits=max_hits,
+                              kernel=kernel, pool_size=pool_size), shape)
 
 
 def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
              pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
-    """``(N,)`` bool: each of ``points`` ``(N, 3)`` lies inside the closed mesh.
+    """``(N,)`` bool: each of ``points`` ``(N, 3)`` lies inside the closed mesh (any
+    batch shape: ``(...)`` for ``(..., 3)``).
 
     Method: from each point, three rays in fixed, well-separated directions
     (:data:`CONTAINS_DIRECTIONS`) count their distinct crossings with

@@ -43,11 +43,28 @@ def check_query(accel: Any, kernel: str | None, pool_size: Any) -> int:
 
 
 def check_rays(rays: Any) -> Rays:
-    if not isinstance(rays, Rays):
+    """``rays`` if it is a :class:`jaxcast.Rays`, else ``ValueError`` saying how to make
+    one of what was passed (origins and directions, Open3D's ``(N, 6)`` rows, a tuple).
+    Queries check it before their other arguments, so ``query(accel, origins,
+    directions)`` is told to wrap its arrays rather than that ``directions`` is no kernel."""
+    if isinstance(rays, Rays):
+        return rays
+    got = type(rays).__name__
+    shape = getattr(rays, "shape", None)
+    if shape is not None and len(shape) >= 1 and shape[-1] == 3:
         raise ValueError(
-            f"rays must be a jaxcast.Rays, got {type(rays).__name__}; "
-            "build one with jc.Rays(origins, directions)")
-    return rays
+            f"rays must be a jaxcast.Rays, got {got} of shape {tuple(shape)}; queries take "
+            "rays, not origins and directions: wrap them as jc.Rays(origins, directions)")
+    if shape is not None and len(shape) >= 1 and shape[-1] == 6:
+        raise ValueError(
+            f"rays must be a jaxcast.Rays, got {got} of shape {tuple(shape)}; split "
+            "Open3D-style rows [ox oy oz dx dy dz] with jc.Rays.from_open3d(rays) "
+            "(that is jc.Rays(rays[..., :3], rays[..., 3:]))")
+    if isinstance(rays, tuple) and len(rays) in (2, 4):
+        raise ValueError(f"rays must be a jaxcast.Rays, got a tuple of {len(rays)}; "
+                         "build one with jc.Rays(*rays)")
+    raise ValueError(f"rays must be a jaxcast.Rays, got {got}; "
+                     "build one with jc.Rays(origins, directions)")
 
 
 def compute_dtype(accel: Any, x: Any) -> np.dtype:

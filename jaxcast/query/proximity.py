@@ -27,7 +27,7 @@ from .. import kernels
 from .._pytree import pytree_dataclass
 from ..accel.morton import morton30
 from ..geometry import float_dtype, is_concrete
-from ..rays import as_points
+from ..rays import flat_points, unflatten
 from .accumulators import NearestPointAccumulator
 from .driver import DEFAULT_POOL_SIZE, check_query, trace
 from .._shapes import pad_rows, pad_rows_with_last
@@ -219,15 +219,19 @@ def _padded_points(batch, size: int):
 
 
 def _check_point_query(accel, points, max_distance, pool_size):
+    """The checked arguments of a point query: ``pool_size``, the points flattened to
+    ``(N, 3)``, ``max_distance`` ``(N,)``, the compute dtype and the points' batch shape."""
     pool_size = check_query(accel, None, pool_size)
-    points = as_points("points", points)
+    points, shape = flat_points("points", points)
     n = points.shape[0]
     if not isinstance(max_distance, jax.Array) or (is_concrete(max_distance) and np.size(max_distance) == 1):
         max_distance = np.asarray(max_distance)
+    if len(shape) != 1 and tuple(max_distance.shape) == shape:
+        max_distance = max_distance.reshape(-1)
     if max_distance.ndim == 0:
         max_distance = max_distance.reshape(1)
     if max_distance.ndim != 1 or max_distance.shape[0] not in (1, n):
-        raise ValueError(f"max_distance must be a scalar or have shape ({n},), "
+        raise ValueError(f"max_distance must be a scalar or have shape {shape}, "
                          f"got {tuple(max_distance.shape)}")
     if is_concrete(max_distance):
         values = np.asarray(max_distance)
@@ -240,7 +244,7 @@ def _check_point_query(accel, points, max_distance, pool_size):
     else:
         points = points.astype(dtype)
     max_distance = jnp.broadcast_to(jnp.asarray(max_distance, dtype), (n,))
-    return pool_size, points, max_distance, dtype
+    return pool_size, points, max_distance, dtype, shape
 
 
 def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
@@ -249,13 +253,16 @@ def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
 
     Args:
       accel: an accelerator (:class:`jaxcast.BVH`, :class:`jaxcast.BruteForce`, ...).
-      points: ``(N, 3)`` query points (``N = 0`` gives empty fields).
-      max_distance: look no farther (scalar or ``(N,)``, ``>= 0``); points with
+      points: ``(N, 3)`` query points (``N = 0`` gives empty fields), or any batch shape
+        ``(..., 3)``.
+      max_distance: look no farther (scalar or ``(N,)``, the points' batch shape,
+        ``>= 0``); points with
         nothing within it get ``prim = -1``, ``distance = point = inf``.
       pool_size: lanes traversed at once (static); see :func:`jaxcast.query.driver.trace`.
 
     Returns:
-      :class:`ClosestPoint` with ``(N,)`` fields (``point`` is ``(N, 3)``). Of faces at
+      :class:`ClosestPoint` with ``(N,)`` fields (``point`` is ``(N, 3)``; ``(...)``
+      and ``(..., 3)`` for a batch shape ``(...)``). Of faces at
       equal distance (a point nearest to a shared edge or vertex) one is reported.
 
     Differentiable: ``point``, ``distance``, ``u``, ``v`` carry gradients to ``points``
@@ -266,13 +273,15 @@ def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     naming the argument; inside ``jit`` a NaN point finds nothing (``prim = -1``,
     ``distance = inf``), and so does a negative ``max_distance``.
     """
-    pool_size, points, max_distance, dtype = _check_point_query(accel, points, max_distance, pool_size)
+    pool_size, points, max_distance, dtype, shape = _check_point_query(accel, points, max_distance,
+                                                                       pool_size)
     n = points.shape[0]
     if n == 0:
-        return ClosestPoint(jnp.zeros((0, 3), dtype), jnp.zeros((0,), dtype),
-                            jnp.zeros((0,), jnp.int32), jnp.zeros((0,), dtype), jnp.zeros((0,), dtype))
-    return dispatch(_closest_point, accel, (points, max_distance),
-                    pad=_padded_points, pool_size=pool_size)
+        return unflatten(ClosestPoint(
+            jnp.zeros((0, 3), dtype), jnp.zeros((0,), dtype), jnp.zeros((0,), jnp.int32),
+            jnp.zeros((0,), dtype), jnp.zeros((0,), dtype)), shape)
+    return unflatten(dispatch(_closest_point, accel, (points, max_distance),
+                              pad=_padded_points, pool_size=pool_size), shape)
 
 
 def distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
@@ -298,9 +307,9 @@ def signed_distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     :func:`distance` (the sign is piecewise constant). Arguments as in
     :func:`closest_point`.
     """
-    pool_size, points, max_distance, dtype = _check_point_query(accel, points, max_distance, pool_size)
-    n = points.shape[0]
-    if n == 0:
-        return jnp.zeros((0,), dtype)
-    return dispatch(_signed_distance, with_normals(accel), (points, max_distance),
-                    pad=_padded_points, pool_size=pool_size)
+    pool_size, points, max_distance, dtype, shape = _check_point_query(accel, points, max_distance,
+                                                                       pool_size)
+    if points.shape[0] == 0:
+        return jnp.zeros(shape, dtype)
+    return unflatten(dispatch(_signed_distance, with_normals(accel), (points, max_distance),
+                              pad=_padded_points, pool_size=pool_size), shape)
