@@ -66,7 +66,7 @@ import numpy as np
 
 from . import query
 from ._checks import check_int
-from ._shapes import bucket
+from ._shapes import batch_bucket, bucket
 from .accel import BVH
 from .geometry import Mesh
 from .rays import unchecked_rays
@@ -78,7 +78,7 @@ __all__ = ["RaycastingScene", "Open3DRaycastingScene", "INVALID_ID", "install", 
 INVALID_ID = 4294967295
 #: A query runs ``ceil(n / CHUNK)`` chunks, each padded to a power of two of at least
 #: ``SMALLEST_CHUNK`` rows.
-SMALLEST_CHUNK = 256
+SMALLEST_CHUNK = batch_bucket(1)
 CHUNK = 1 << 16
 #: Slots per ray tried in turn by ``count_intersections`` and ``list_intersections``:
 #: rays that fill one size are traced again with the next; counts saturate at the last.
