@@ -8,6 +8,8 @@ of CONTRACT_CHUNK, so its queries reuse the contract's compiled programs."""
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -240,6 +242,13 @@ def test_open3d_tensors_in_and_out_and_install(spheres, spheres_rays):
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(60.0, [0.0, 0, 0], [1.0, 2, 3], [0.0, 1, 0], 8, 6)
     np.testing.assert_allclose(jo3d.RaycastingScene.create_rays_pinhole(
         60.0, [0.0, 0, 0], [1.0, 2, 3], [0.0, 1, 0], 8, 6), rays.numpy(), rtol=1e-6, atol=1e-7)
+    K = np.array([[100.0, 0.5, 32.0], [0.0, 110.0, 24.0], [0.0, 0.0, 1.0]])
+    extrinsic = np.array([[0.0, 1, 0, 0.1], [-1, 0, 0, 0.2], [0, 0, 1, 2], [0, 0, 0, 1]])
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(extrinsic),
+                                                              8, 6)
+    ours = jo3d.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(extrinsic), 8, 6)
+    assert isinstance(ours, o3d.core.Tensor)
+    np.testing.assert_allclose(ours.numpy(), rays.numpy(), rtol=1e-6, atol=1e-7)
     original = o3d.t.geometry.RaycastingScene
     with jo3d.installed():
         assert jo3d.is_installed() and o3d.t.geometry.RaycastingScene is jo3d.Open3DRaycastingScene
@@ -271,6 +280,15 @@ def test_queries_keep_the_batch_shape(fandisk_bvh, fandisk_rays):
     assert got.point.shape == (4, 8, 32, 3) and got.distance.shape == (4, 8, 32)
     np.testing.assert_array_equal(np.asarray(got.distance).reshape(-1), want.distance)
     np.testing.assert_array_equal(np.asarray(got.point).reshape(-1, 3), want.point)
+    # Traced (jit, vmap, grad: shapes only, nothing compiled) the batch shape is kept too.
+    image_o, image_d = o.reshape(32, 32, 3), d.reshape(32, 32, 3)
+    t = jax.eval_shape(lambda a, b: jc.closest_hit(fandisk_bvh, jc.Rays(a, b)).t, image_o, image_d)
+    assert t.shape == (32, 32)
+    hit = jax.eval_shape(jax.vmap(lambda a, b: jc.any_hit(fandisk_bvh, jc.Rays(a, b))),
+                         o.reshape(4, 16, 16, 3), d.reshape(4, 16, 16, 3))
+    assert hit.shape == (4, 16, 16)
+    grad = jax.eval_shape(jax.grad(lambda p: jnp.sum(jc.distance(fandisk_bvh, p))), points)
+    assert grad.shape == points.shape
 
 
 def test_habits_from_other_libraries_get_told_what_to_do(fandisk_bvh, fandisk_rays):
