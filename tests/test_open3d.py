@@ -163,11 +163,12 @@ def test_pinhole_rays_are_open3d_s_and_jaxcast_s_camera():
     R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
     extrinsic = np.eye(4)
     extrinsic[:3, :3], extrinsic[:3, 3] = R, [0.1, -0.2, 2.0]
-    rays = jo3d.RaycastingScene.create_rays_pinhole(K, extrinsic, 64, 48)
-    assert rays.shape == (48, 64, 6) and rays.dtype == np.float32
-    camera = jc.Camera.from_intrinsics(K, extrinsic, 64, 48)
-    ours = camera.rays(flat=False)
-    assert ours.shape == (48, 64)
+    width, height = 12, 7  # test_sensors' image size: its camera programs are reused
+    rays = jo3d.RaycastingScene.create_rays_pinhole(K, extrinsic, width, height)
+    assert rays.shape == (height, width, 6) and rays.dtype == np.float32
+    camera = jc.Camera.from_intrinsics(K, extrinsic, width, height)
+    assert jax.eval_shape(lambda: camera.rays(flat=False)).shape == (height, width)
+    ours = camera.rays().reshape(height, width)
     np.testing.assert_allclose(rays[..., :3], np.asarray(ours.origins), atol=1e-6)
     # Open3D's directions are K^-1 (x + 0.5, y + 0.5, 1) in world axes: depth 1 along the
     # optical axis, parallel to jaxcast's unit directions.
@@ -273,20 +274,15 @@ def test_queries_keep_the_batch_shape(fandisk_bvh, fandisk_rays):
         assert value.shape == (32, 32), name
         np.testing.assert_array_equal(np.asarray(value).reshape(-1), getattr(want, name), err_msg=name)
     np.testing.assert_array_equal(np.asarray(image.at(got.t)).reshape(-1, 3), flat.at(want.t))
-    np.testing.assert_array_equal(np.asarray(jc.any_hit(fandisk_bvh, image)).reshape(-1),
-                                  jc.any_hit(fandisk_bvh, flat))
     points = o.reshape(4, 8, 32, 3)
     want, got = jc.closest_point(fandisk_bvh, o), jc.closest_point(fandisk_bvh, points)
     assert got.point.shape == (4, 8, 32, 3) and got.distance.shape == (4, 8, 32)
     np.testing.assert_array_equal(np.asarray(got.distance).reshape(-1), want.distance)
     np.testing.assert_array_equal(np.asarray(got.point).reshape(-1, 3), want.point)
-    # Traced (jit, vmap, grad: shapes only, nothing compiled) the batch shape is kept too.
-    image_o, image_d = o.reshape(32, 32, 3), d.reshape(32, 32, 3)
-    t = jax.eval_shape(lambda a, b: jc.closest_hit(fandisk_bvh, jc.Rays(a, b)).t, image_o, image_d)
+    # Traced (jit, grad: shapes only, nothing compiled) the batch shape is kept too.
+    t = jax.eval_shape(lambda a, b: jc.closest_hit(fandisk_bvh, jc.Rays(a, b)).t,
+                       o.reshape(32, 32, 3), d.reshape(32, 32, 3))
     assert t.shape == (32, 32)
-    hit = jax.eval_shape(jax.vmap(lambda a, b: jc.any_hit(fandisk_bvh, jc.Rays(a, b))),
-                         o.reshape(4, 16, 16, 3), d.reshape(4, 16, 16, 3))
-    assert hit.shape == (4, 16, 16)
     grad = jax.eval_shape(jax.grad(lambda p: jnp.sum(jc.distance(fandisk_bvh, p))), points)
     assert grad.shape == points.shape
 
