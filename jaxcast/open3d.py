@@ -455,8 +455,8 @@ class RaycastingScene:
         return self._out(kind)(self._inside(p).astype(_DTYPE).reshape(shape))
 
     # --- cameras -------------------------------------------------------------------
-    @staticmethod
-    def create_rays_pinhole(*args: Any, **kwargs: Any) -> Any:
+    @classmethod
+    def create_rays_pinhole(cls, *args: Any, **kwargs: Any) -> Any:
         """``(height_px, width_px, 6)`` float32 rays of a pinhole camera, as Open3D's:
 
         * ``create_rays_pinhole(intrinsic_matrix (3, 3), extrinsic_matrix (4, 4),
@@ -469,8 +469,9 @@ class RaycastingScene:
           view, principal point at the image centre; built as Open3D builds it (the
           camera's y axis is ``up``, so image row 0 looks along ``-up``).
 
-        Returns an Open3D tensor when the matrices (or ``center``) are Open3D tensors
-        or Open3D's scene is replaced (:func:`install`), else a NumPy array.
+        Returns an Open3D tensor when the matrices (or ``center``) are Open3D tensors,
+        and always from :class:`Open3DRaycastingScene`; else a NumPy array. (A class
+        method called as Open3D's static one: ``RaycastingScene.create_rays_pinhole``.)
         """
         by_fov = "fov_deg" in kwargs or (
             bool(args) and np.ndim(_numpy(args[0])) == 0 and "intrinsic_matrix" not in kwargs)
@@ -500,7 +501,7 @@ class RaycastingScene:
             first = given["intrinsic_matrix"]
             K = _cast_matrix("intrinsic_matrix", first, (3, 3))
             extrinsic = _cast_matrix("extrinsic_matrix", given["extrinsic_matrix"], (4, 4))
-        kind = "open3d" if is_installed() or _is_open3d(first) else "numpy"
+        kind = "open3d" if cls._open3d_out or _is_open3d(first) else "numpy"
         return _output(_pinhole(K, extrinsic, width, height), kind)
 
 

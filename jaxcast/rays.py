@@ -247,7 +247,7 @@ class Rays:
 
     @property
     def count(self) -> int:
-        """How many rays: the product of :attr:`shape`."""
+        """How many rays: the product of :attr:`shape` (``len(rays)`` too)."""
         return int(np.prod(self.shape, dtype=np.int64))
 
     @property

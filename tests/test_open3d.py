@@ -240,9 +240,10 @@ def test_open3d_tensors_in_and_out_and_install(spheres, spheres_rays):
     np.testing.assert_allclose(got["t_hit"][hit], want["t_hit"][hit], rtol=1e-5)
     np.testing.assert_allclose(got["primitive_normals"][hit], want["primitive_normals"][hit], atol=1e-5)
     np.testing.assert_allclose(got["primitive_uvs"][hit], want["primitive_uvs"][hit], atol=1e-4)
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(60.0, [0.0, 0, 0], [1.0, 2, 3], [0.0, 1, 0], 8, 6)
-    np.testing.assert_allclose(jo3d.RaycastingScene.create_rays_pinhole(
-        60.0, [0.0, 0, 0], [1.0, 2, 3], [0.0, 1, 0], 8, 6), rays.numpy(), rtol=1e-6, atol=1e-7)
+    look = (60.0, [0.0, 0, 0], [1.0, 2, 3], [0.0, 1, 0], 8, 6)  # fov, center, eye, up, w, h
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(*look)
+    np.testing.assert_allclose(jo3d.RaycastingScene.create_rays_pinhole(*look), rays.numpy(),
+                               rtol=1e-6, atol=1e-7)
     K = np.array([[100.0, 0.5, 32.0], [0.0, 110.0, 24.0], [0.0, 0.0, 1.0]])
     extrinsic = np.array([[0.0, 1, 0, 0.1], [-1, 0, 0, 0.2], [0, 0, 1, 2], [0, 0, 0, 1]])
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(extrinsic),
