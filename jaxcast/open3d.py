@@ -140,10 +140,13 @@ def _cast_matrix(name: str, x: Any, shape: tuple) -> np.ndarray:
     return a
 
 
-def _chunks(n: int):
-    """``(start, rows, padded size)`` of each chunk of ``n`` rows."""
-    for start in range(0, n, CHUNK):
-        m = min(CHUNK, n - start)
+def _chunks(n: int, shorter: int = 1):
+    """``(start, rows, padded size)`` of each chunk of ``n`` rows, chunks ``shorter``
+    times shorter than :data:`CHUNK` (retries with more hit slots per row keep a
+    chunk's memory that of the first try)."""
+    rows = max(SMALLEST_CHUNK, CHUNK // shorter)
+    for start in range(0, n, rows):
+        m = min(rows, n - start)
         yield start, m, bucket(m, SMALLEST_CHUNK)
 
 
@@ -228,12 +231,13 @@ class RaycastingScene:
         kind = "open3d" if self._open3d_out else kind
         return lambda value: _output(value, kind)
 
-    def _trace(self, fn, rays: np.ndarray, tnear: float = 0.0, tfar: float = np.inf) -> list:
+    def _trace(self, fn, rays: np.ndarray, tnear: float = 0.0, tfar: float = np.inf,
+               shorter: int = 1) -> list:
         """``fn(bvh, chunk)`` over padded chunks of rays; returns NumPy outputs per ray.
         Rays with a zero or non-finite component, and padding, get an empty interval."""
         bvh = self._scene()["bvh"]
         pieces = []
-        for start, m, size in _chunks(rays.shape[0]):
+        for start, m, size in _chunks(rays.shape[0], shorter):
             r = np.zeros((size, 6), _DTYPE)
             r[:, 5] = 1
             r[:m] = rays[start:start + m]
@@ -300,26 +304,26 @@ class RaycastingScene:
         return self._out(kind)(hit.astype(bool).reshape(shape))
 
     def _crossings(self, r: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``t, prim, u, v`` ``(n, k)`` of every ray's crossings, nearest first, with
-        ``k`` the first of :data:`HIT_BUCKETS` that holds every ray's (or the last)."""
-        n = r.shape[0]
-        todo = np.arange(n)
-        found = None
-        for k in HIT_BUCKETS:
-            t, prim, u, v = self._trace(lambda bvh, rays: _multi(bvh, rays, k), r[todo])
-            if found is None:
-                found = [np.full((n, k), np.inf, _DTYPE), np.full((n, k), -1, np.int64),
-                         np.zeros((n, k), _DTYPE), np.zeros((n, k), _DTYPE)]
-            else:
-                found = [np.pad(x, ((0, 0), (0, k - x.shape[1])), constant_values=fill)
-                         for x, fill in zip(found, (np.inf, -1, 0, 0))]
-            for x, y in zip(found, (t, prim, u, v)):
-                x[todo] = y
-            full = prim[:, -1] >= 0
-            if not full.any() or k >= self._scene()["faces"]:
+        """Every crossing of every ray, grouped by ray (ascending), nearest first:
+        ``(ray_ids, t, prim, u, v)``, one entry per crossing. Rays are traced with the
+        first of :data:`HIT_BUCKETS` slots; those that fill them again with the next
+        (up to the last, or the scene's face count, where counts saturate)."""
+        todo = np.arange(r.shape[0])
+        parts = []
+        for i, k in enumerate(HIT_BUCKETS):
+            t, prim, u, v = self._trace(lambda bvh, rays: _multi(bvh, rays, k), r[todo],
+                                        shorter=k // HIT_BUCKETS[0])
+            last = i == len(HIT_BUCKETS) - 1 or k >= self._scene()["faces"]
+            done = (prim[:, -1] < 0) | last
+            rows, slots = np.nonzero((prim >= 0) & done[:, None])  # by ray, nearest first
+            parts.append((todo[rows], t[rows, slots], prim[rows, slots], u[rows, slots],
+                          v[rows, slots]))
+            todo = todo[~done]
+            if todo.size == 0:
                 break
-            todo = todo[full]
-        return tuple(found)
+        ray_ids, t, prim, u, v = (np.concatenate(x) for x in zip(*parts))
+        order = np.argsort(ray_ids, kind="stable")
+        return tuple(x[order] for x in (ray_ids, t, prim, u, v))
 
     def count_intersections(self, rays: Any, nthreads: int = 0) -> Any:
         """``(...)`` int32: surface crossings of each ray with ``t >= 0`` (each crossed
@@ -327,7 +331,7 @@ class RaycastingScene:
         r, shape, kind = self._rays(rays)
         count = np.zeros(r.shape[0], np.int32)
         if r.shape[0] and self._scene() is not None:
-            count = np.sum(self._crossings(r)[1] >= 0, axis=1, dtype=np.int32)
+            count = np.bincount(self._crossings(r)[0], minlength=r.shape[0]).astype(np.int32)
         return self._out(kind)(count.reshape(shape))
 
     def list_intersections(self, rays: Any, nthreads: int = 0) -> dict:
@@ -341,23 +345,20 @@ class RaycastingScene:
         """
         r, _, kind = self._rays(rays)
         n = r.shape[0]
-        t = np.zeros((n, 0), _DTYPE)
-        prim = np.zeros((n, 0), np.int64)
-        u = v = t
+        ray_ids, prim = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        t = u = v = np.zeros(0, _DTYPE)
         if n and self._scene() is not None:
-            t, prim, u, v = self._crossings(r)
-        hit = prim >= 0
-        splits = np.concatenate([[0], np.cumsum(hit.sum(axis=1))]).astype(np.uint32)
-        ray_ids = np.nonzero(hit)[0].astype(np.uint32)
+            ray_ids, t, prim, u, v = self._crossings(r)
+        splits = np.concatenate([[0], np.cumsum(np.bincount(ray_ids, minlength=n))])
         if self._scene() is not None:
-            geom, local = self._ids(prim[hit])
+            geom, local = self._ids(prim)
         else:
             geom = local = np.zeros(0, np.uint32)
         out = self._out(kind)
-        return {"ray_splits": out(splits), "ray_ids": out(ray_ids), "geometry_ids": out(geom),
-                "primitive_ids": out(local),
-                "primitive_uvs": out(np.stack([u[hit], v[hit]], axis=-1).astype(_DTYPE).reshape(-1, 2)),
-                "t_hit": out(t[hit].astype(_DTYPE))}
+        return {"ray_splits": out(splits.astype(np.uint32)), "ray_ids": out(ray_ids.astype(np.uint32)),
+                "geometry_ids": out(geom), "primitive_ids": out(local),
+                "primitive_uvs": out(np.stack([u, v], axis=-1).astype(_DTYPE).reshape(-1, 2)),
+                "t_hit": out(t.astype(_DTYPE))}
 
     # --- points --------------------------------------------------------------------
     def _points(self, query_points: Any) -> tuple[np.ndarray, tuple, str]:
@@ -369,10 +370,10 @@ class RaycastingScene:
                              f"inf (first: {np.unravel_index(int(np.argmax(bad)), a.shape[:-1])})")
         return flat, a.shape[:-1], _kind(query_points)
 
-    def _trace_points(self, fn, points: np.ndarray) -> list:
+    def _trace_points(self, fn, points: np.ndarray, shorter: int = 1) -> list:
         bvh = self._scene()["bvh"]
         pieces = []
-        for start, m, size in _chunks(points.shape[0]):
+        for start, m, size in _chunks(points.shape[0], shorter):
             p = np.empty((size, 3), _DTYPE)
             p[:m] = points[start:start + m]
             p[m:] = points[start]
@@ -431,7 +432,8 @@ class RaycastingScene:
             if todo.size == 0:
                 break
             votes, undecided = self._trace_points(
-                lambda bvh, p: tuple(query.containment(bvh, p, max_hits=k)), points[todo])
+                lambda bvh, p: tuple(query.containment(bvh, p, max_hits=k)), points[todo],
+                shorter=k // CONTAINS_HITS[0])
             inside[todo] = votes
             todo = todo[undecided]
         return inside
