@@ -63,8 +63,8 @@ nav:
       - Point queries: point-queries.md
       - Rendering and visibility gradients: rendering.md
       - For trimesh users: trimesh.md
+      - For Open3D users: open3d.md
       # Pages other branches add; each goes in the nav with its file:
-      # - For Open3D users: open3d.md
       # - Occupancy: occupancy.md
       # - Instances: instances.md
   - Examples: examples.md
