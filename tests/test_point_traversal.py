@@ -199,3 +199,31 @@ def test_distance_gradient_matches_finite_differences(soup, structure):
                 - np.asarray(distance(points - step * direction))) / (2 * step)
         np.testing.assert_allclose(np.sum(grad * direction, axis=1), diff, atol=1e-6)
         np.testing.assert_allclose(grad, (points - q_ref) / d_ref[:, None], atol=1e-9)
+
+
+def test_bvh_guess_grid_holds_valid_rows_near_each_cell(fandisk):
+    """The BVH's first guesses (tested before its walk, so any rows give exact answers)
+    are rows of its table, and each cell's rows hold a centroid near the cell's centre
+    against a NumPy brute force over all centroids: jump flooding keeps one centroid
+    per filled cell, so at most a cell's diagonal farther than the nearest, and for most
+    cells the nearest itself."""
+    from jaxcast.accel.bvh import GUESS_ROWS, _QUEUE_BITS, _point_guess_grid
+
+    coords = np.asarray(built("bvh", "fandisk", fandisk).triangles.coords, np.float64)
+    g = 8
+    queues, frame = _point_guess_grid(coords.astype(np.float32), g)
+    start, count = queues >> _QUEUE_BITS, queues & ((1 << _QUEUE_BITS) - 1)
+    assert queues.shape == (g ** 3,)
+    assert np.all(count == GUESS_ROWS) and np.all(start >= 0)
+    assert np.all(start + count <= len(coords))
+    cent = coords.reshape(-1, 3, 3).mean(axis=1)
+    lo, per_unit = frame.astype(np.float64)
+    axis = np.arange(g) + 0.5
+    centres = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3) / per_unit + lo
+    d2 = ((centres[:, None, :] - cent[None]) ** 2).sum(-1)  # (g**3, F)
+    window = start[:, None] + np.arange(GUESS_ROWS)
+    held = np.sqrt(np.take_along_axis(d2, window, axis=1).min(axis=1))
+    nearest = np.sqrt(d2.min(axis=1))
+    cell_diagonal = np.linalg.norm(1 / per_unit)
+    assert np.all(held <= nearest + cell_diagonal * (1 + 1e-6))
+    assert np.median(held / nearest) < 1 + 1e-6

@@ -35,7 +35,7 @@ import numpy as np
 from .. import kernels
 from .._shapes import SMALLEST_TABLE, bucket, pad_rows, stack_bucket
 from .._pytree import pytree_dataclass, replace, static_field
-from ..geometry import Mesh, TriangleTable, float_dtype
+from ..geometry import Mesh, TriangleTable, float_dtype, is_concrete
 from . import bvh_host
 from .bvh_device import build_device, tree_bounds
 from .._checks import check_choice, check_int
@@ -383,6 +383,7 @@ class BVH(Accelerator):
     stack_size: int = static_field()
     leaf_size: int = static_field()
     info: BuildInfo = static_field()
+    point_guess: Any = None  # (queues, frame) in a traversal view: see _point_guess_grid
 
     @classmethod
     @accepts_meshes
@@ -513,12 +514,20 @@ class BVH(Accelerator):
         arrays to powers of two, at least :data:`jaxcast._shapes.SMALLEST_TABLE` rows
         (and the stack by :func:`jaxcast._shapes.stack_bucket`), lets meshes of similar
         size share one compiled program instead of compiling each. Padding rows are
-        never referenced. Differentiable (padding is a concatenation).
+        never referenced. Differentiable (padding is a concatenation). Over concrete
+        coordinates the view also holds the point traversal's first guesses
+        (:func:`_point_guess_grid`).
         """
         def rows(x):
             return bucket(x.shape[0], SMALLEST_TABLE)
 
+        coords = self.triangles.coords
+        guess = None
+        if is_concrete(coords) and coords.ndim == 2:  # not a stack of trees
+            guess = _point_guess_grid(np.asarray(coords), guess_cells(rows(coords)))
+            guess = None if guess is None else jax.device_put(guess)
         return replace(self, triangles=self.triangles.padded(rows(self.triangles.coords)),
+                       point_guess=guess,
                        node_bounds=pad_rows(self.node_bounds, rows(self.node_bounds), jnp.nan),
                        node_children=pad_rows(self.node_children, rows(self.node_children), 0),
                        faces=None, leaf_rows=None,
@@ -672,24 +681,154 @@ class BVH(Accelerator):
     # distance for the slab test and the point-triangle squared distance for the ray
     # kernel: nearest child first, the far one pushed, both pruned against the best
     # squared distance so far (the accumulator's limit). near0/near1 then hold the
-    # children's squared distances, tri_t the last triangle's.
+    # children's squared distances, tri_t the last triangle's. A lane starts with its
+    # first guess in the triangle queue (see _point_guess_grid): its distance arrives
+    # while the walk is still near the root, so the walk prunes with it from there on.
     def point_traversal_init(self, lanes: kernels.PointLanes) -> dict:
-        return self._walk_init(lanes.px.shape, lanes.px.dtype)
+        st = self._walk_init(lanes.px.shape, lanes.px.dtype)
+        if self.point_guess is not None:
+            st["queue"] = self._guess_queue(lanes)
+            st["guessing"] = jnp.ones(lanes.px.shape, bool)  # the queue holds guesses
+        return st
 
     def point_traversal_active(self, st: dict) -> jax.Array:
         return self.traversal_active(st)
 
     def point_traversal_restart(self, st: dict, mask: jax.Array, lanes: kernels.PointLanes) -> dict:
-        return self.traversal_restart(st, mask, lanes)
+        st = self.traversal_restart(st, mask, lanes)
+        if self.point_guess is not None:
+            st["queue"] = jnp.where(mask, self._guess_queue(lanes), st["queue"])
+            st["guessing"] = st["guessing"] | mask
+        return st
+
+    def _guess_queue(self, lanes: kernels.PointLanes) -> jax.Array:
+        """``(P,)`` triangle queues holding each lane's first guesses: the rows stored
+        for the guess-grid cell of its point (the nearest cell for points outside the
+        grid; some cell for a NaN point, which no triangle test accepts)."""
+        queues, frame = self.point_guess
+        g = round(queues.shape[0] ** (1 / 3))
+        frame = frame.astype(lanes.px.dtype)
+        cell = jnp.zeros(lanes.px.shape, jnp.int32)
+        for k, x in enumerate((lanes.px, lanes.py, lanes.pz)):
+            c = jnp.clip(jnp.nan_to_num((x - frame[0, k]) * frame[1, k]), 0, g - 1)
+            cell = cell * g + c.astype(jnp.int32)
+        return queues.at[cell.astype(jnp.uint32)].get(mode="promise_in_bounds")
 
     def point_traversal_step(self, st: dict, lanes: kernels.PointLanes, acc, acc_state):
         """One iteration of the point traversal: :meth:`traversal_step` with point
-        distances for the box and triangle tests."""
+        distances for the box and triangle tests.
+
+        A guess's distance is offered a little larger than it is (see
+        :func:`_after_ties`): it prunes as well, but a triangle the walk finds at the
+        same distance, the guess itself included, takes its place, so the answer is
+        the walk's own, whatever the guesses were.
+        """
+        guessing = st.get("guessing")
+
         def triangle(row, valid, limit):
-            return point_triangle_distance2(self.triangles, lanes, row, valid, limit)
+            d2 = point_triangle_distance2(self.triangles, lanes, row, valid, limit)
+            return d2 if guessing is None else jnp.where(guessing, _after_ties(d2), d2)
 
         def child(box, limit):
             d = kernels.point_box_distance2(lanes, *box)
             return jnp.where(d <= limit, d, jnp.inf)
 
-        return self._walk(st, acc, acc_state, lanes, triangle, child)
+        out, acc_state = self._walk(st, acc, acc_state, lanes, triangle, child)
+        if guessing is not None:
+            # The last guess is tested once one is left; a leaf may load right after.
+            out["guessing"] = guessing & ((st["queue"] & _QUEUE_COUNT) > 1)
+        return out, acc_state
+
+
+def _after_ties(d2: jax.Array) -> jax.Array:
+    """``d2`` raised above every value that rounds equal to it (a few ulps, and at
+    least the smallest normal number: XLA flushes subnormals to zero)."""
+    info = jnp.finfo(d2.dtype)
+    return d2 * (1 + 4 * float(info.eps)) + float(info.tiny)
+
+
+#: Most cells per axis of the point traversal's guess grid (:func:`_point_guess_grid`).
+MAX_GUESS_CELLS = 32
+#: Rows of the triangle table around each guess that a lane starts with in its queue.
+GUESS_ROWS = 8
+
+
+def guess_cells(rows: int) -> int:
+    """Cells per axis of the guess grid for a triangle table padded to ``rows``: the
+    largest power of two up to :data:`MAX_GUESS_CELLS` whose cube is at most a quarter
+    of ``rows`` (at least 2), so tables of one size share one grid shape."""
+    g = 2
+    while g < MAX_GUESS_CELLS and (2 * g) ** 3 * 4 <= rows:
+        g *= 2
+    return g
+
+
+def _point_guess_grid(coords: np.ndarray, g: int):
+    """The point traversal's first guesses: a ``g**3`` grid over the box of the centroids
+    of the triangles ``coords`` ``(F, 9)``, holding per cell a few rows near it.
+
+    A point's nearest triangle is what prunes its walk, and the walk meets its first
+    triangle only after descending the whole depth of the tree; tested first, triangles
+    near the point prune from the first levels on. Any rows give exact answers (they
+    are only tested before the others); near ones save work. Each cell holds a row
+    whose centroid is near its centre (by jump flooding, Rong and Tan 2006: the nearest
+    of one centroid per filled cell) and the rows around it in the table,
+    :data:`GUESS_ROWS` in all (neighbours in leaf order are near in space): the walk's
+    descent tests them one per step, when its triangle test would otherwise idle.
+
+    Returns ``(queues, frame)``: ``(g**3,)`` int32 triangle queues (first row and
+    count, packed as the traversal's queue), cell ``(i, j, k)`` at ``(i * g + j) * g +
+    k``; ``(2, 3)`` the grid's lower corner and cells per unit length on each axis.
+    None when no triangle has finite coordinates.
+    """
+    pts = coords.reshape(-1, 3, 3).astype(np.float64)
+    cent = pts.mean(axis=1)
+    finite = np.flatnonzero(np.all(np.isfinite(cent), axis=1))
+    if finite.size == 0:
+        return None
+    cent = cent[finite]
+    lo, hi = cent.min(axis=0), cent.max(axis=0)
+    extent = hi - lo
+    scale = np.where(extent > 0, g / np.where(extent > 0, extent, 1), 0.0)
+    ijk = np.clip(((cent - lo) * scale).astype(np.int64), 0, g - 1)
+    cell = (ijk[:, 0] * g + ijk[:, 1]) * g + ijk[:, 2]
+    centre = lo + (ijk + 0.5) / np.where(scale > 0, scale, 1)
+    off = np.sum((cent - centre) ** 2, axis=1)
+    by = np.lexsort((off, cell))
+    first = by[np.r_[True, cell[by][1:] != cell[by][:-1]]]
+    # Jump flooding: each cell looks at the cells a step away in each of 26 directions
+    # and keeps the centroid nearest its centre among theirs and its own, with steps
+    # halving from half the grid to one cell (which reaches every cell). Each filled
+    # cell offers one centroid, so a cell may keep one a little farther than the
+    # nearest of all; any is a valid guess.
+    unit = ((cent - lo) * scale - 0.5).astype(np.float32)  # centroids in cell units
+    best = np.full((g, g, g), -1, np.int64)  # index into cent, -1: none yet
+    best.reshape(-1)[cell[first]] = first
+    centre = np.arange(g, dtype=np.float32)
+    # Distances in length units: cells are boxes of the mesh's proportions.
+    wx, wy, wz = (np.where(scale > 0, 1 / np.where(scale > 0, scale, 1), 1) ** 2).astype(np.float32)
+    for step in (g >> k for k in range(1, g.bit_length())):
+        filled = best >= 0
+        near = np.full((3, g, g, g), np.inf, np.float32)  # kept centroids
+        near[:, filled] = unit[best[filled]].T
+        p_best = np.pad(best, step, constant_values=-1)
+        p_near = np.pad(near, ((0, 0),) + ((step, step),) * 3, constant_values=np.inf)
+        cur, cur_d = best, np.full((g, g, g), np.inf, np.float32)
+        for dx in (0, step, 2 * step):
+            ex = wx * (p_near[0, dx:dx + g] - centre[:, None, None]) ** 2
+            for dy in (0, step, 2 * step):
+                ey = wy * (p_near[1, dx:dx + g, dy:dy + g] - centre[None, :, None]) ** 2
+                for dz in (0, step, 2 * step):
+                    d = (ex[:, dy:dy + g, dz:dz + g] + ey[:, :, dz:dz + g]
+                         + wz * (p_near[2, dx:dx + g, dy:dy + g, dz:dz + g] - centre) ** 2)
+                    better = d < cur_d
+                    cur = np.where(better, p_best[dx:dx + g, dy:dy + g, dz:dz + g], cur)
+                    cur_d = np.minimum(d, cur_d)
+        best = cur
+    rows = finite[best.reshape(-1)]
+    total = coords.shape[0]
+    count = min(GUESS_ROWS, total)
+    start = np.clip(rows - count // 2, 0, total - count)
+    queue = (start << _QUEUE_BITS) | count
+    frame = np.stack([lo, scale]).astype(coords.dtype)
+    return queue.astype(np.int32), frame
