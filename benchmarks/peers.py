@@ -373,7 +373,7 @@ def table(rows: list[dict]) -> str:
              "| --- | --- | --- | ---: | ---: | ---: | --- |"]
     for r in sorted(rows, key=lambda r: (r["query"], r["inputs"])):
         base = ours.get((r["query"], r["inputs"].split(" (")[0]))
-        ratio = "" if r["engine"].startswith("jaxcast") or base is None else f"{base / r['rate']:.2f}x"
+        ratio = "" if r["engine"].startswith("jaxcast") or base is None else f"{base / r['rate']:.2g}x"
         lines.append(f"| {r['query']} | {r['inputs']} | {r['engine']} | {r['rate']:.3g} | "
                      f"{r['threads']:.1f} | {ratio} | {r['deviation']} |")
     return "\n".join(lines)
