@@ -1,0 +1,277 @@
+"""Solid cells: the parity of each containment ray, tabulated once per accelerator on a
+regular grid of cells, so :func:`jaxcast.contains` answers most points by a lookup.
+
+For direction ``d`` (each of :data:`jaxcast.CONTAINS_DIRECTIONS`), the parity of the
+ray from ``p`` along ``d`` changes only where ``p`` crosses the surface, or, for a mesh
+with boundary edges (holes, open sheets), where the ray sweeps over such an edge: on
+the *shadow* of the boundary, the boundary swept backwards along ``-d``. A cell touched
+by neither (conservatively: a triangle's plane within its box and margin; the shadow
+sampled at half a cell and dilated by one) is *clear* for ``d``: every point in it has
+the same parity, and the same crossing count up to silhouettes.
+
+The parity of a clear cell's centre ``c`` is that of ``c``'s ray: the crossings of a
+segment ``c -> c + m h d`` (``h`` the cell size, ``m >= 1`` the first step that lands in
+another clear cell, or leaves the grid) plus the parity of the cell it lands in. Where
+no surface cell is within one cell of the segment it crosses nothing; otherwise it is
+cast (:func:`jaxcast.count_hits`). Summing along these chains (pointer jumping) gives
+every clear cell's crossing count; a chain that meets an unclear cell within
+:data:`MAX_STEPS` steps, or a segment that fills its slots, leaves its cells unknown.
+The grid has two spare cells around the mesh's box: a ray that leaves the grid leaves
+the box and crosses nothing more.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+__all__ = ["SolidCells", "solid_cells", "GRID_CELLS", "MAX_STEPS", "SEGMENT_HITS"]
+
+# Cells along the longest side of the mesh's box: the shell of surface cells whose
+# points still cast (short) rays is a few cells thick.
+GRID_CELLS = 128
+# Steps of one cell a chain (or a point's segment) takes to reach a clear cell.
+MAX_STEPS = 8
+# Slots of the segments' crossing counts: a segment a few cells long crosses few sheets.
+SEGMENT_HITS = 8
+# Spare cells around the mesh's box, and the grid's offset from the box (a fraction of
+# a cell, so cell centres do not line up with a CAD mesh's round coordinates).
+PAD_CELLS = 2
+OFFSET = 0.381966
+# Margin around each cell, in cells, within which a triangle marks it: far above the
+# rounding of points and coordinates, so a point near a cell's side is in either.
+MARGIN = 0.05
+
+
+class SolidCells(NamedTuple):
+    """Per-cell crossing counts of the containment rays (host arrays).
+
+    Attributes:
+      origin: ``(3,)`` float64 corner of cell ``(0, 0, 0)``.
+      size: the cells' side ``h``.
+      shape: ``(3,)`` cells per axis.
+      counts: ``(D, X, Y, Z)`` int16: crossings of the ray along direction ``k`` from
+        the cell's centre (capped at 255); ``-1`` where the cell is not clear for that
+        direction or its chain is unknown.
+      shadowed: ``(X, Y, Z)`` bool, the shadows of every direction grown by one more
+        cell (a segment whose samples avoid it crosses no shadow); ``None`` for a mesh
+        without boundary edges.
+    """
+
+    origin: np.ndarray
+    size: float
+    shape: np.ndarray
+    counts: np.ndarray
+    shadowed: np.ndarray | None
+
+    def cell_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(flat index, in grid)`` of the cells of ``points`` ``(N, 3)``."""
+        ijk = np.floor((np.asarray(points, np.float64) - self.origin) / self.size)
+        inside = np.all((ijk >= 0) & (ijk < self.shape), axis=1)
+        ijk = np.where(inside[:, None], ijk, 0).astype(np.int64)
+        return np.ravel_multi_index(ijk.T, tuple(self.shape)), inside
+
+
+def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndarray) -> np.ndarray:
+    """``shape`` bool: cells (grown by ``MARGIN``) that a triangle's box and plane meet."""
+    margin = MARGIN * h
+    lo = np.floor((tri.min(axis=1) - margin - origin) / h).astype(np.int64)
+    hi = np.floor((tri.max(axis=1) + margin - origin) / h).astype(np.int64)
+    lo, hi = np.clip(lo, 0, shape - 1), np.clip(hi, 0, shape - 1)
+    span = hi - lo + 1
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(length > 0, n / np.where(length > 0, length, 1), 0)
+    reach = (h / 2 + margin) * np.abs(n).sum(axis=1)
+    offset = np.einsum("ij,ij->i", n, tri[:, 0])
+    marked = np.zeros(int(np.prod(shape)), bool)
+    per_tri = np.prod(span, axis=1)
+    total = np.cumsum(per_tri)
+    start = 0
+    while start < len(tri):  # chunks of about 4M (triangle, cell) pairs
+        stop = max(int(np.searchsorted(total, total[start] - per_tri[start] + (1 << 22), "right")), start + 1)
+        rows = np.arange(start, stop)
+        start = stop
+        rep = np.repeat(rows, per_tri[rows])
+        first = np.cumsum(per_tri[rows]) - per_tri[rows]
+        local = np.arange(rep.size) - np.repeat(first, per_tri[rows])
+        sy, sz = span[rep, 1], span[rep, 2]
+        ijk = lo[rep] + np.stack([local // (sy * sz), (local // sz) % sy, local % sz], axis=1)
+        centre = origin + (ijk + 0.5) * h
+        near = np.abs(np.einsum("ij,ij->i", n[rep], centre) - offset[rep]) <= reach[rep]
+        marked[np.ravel_multi_index(ijk[near].T, tuple(shape))] = True
+    return marked.reshape(tuple(shape))
+
+
+def _grown(mask: np.ndarray) -> np.ndarray:
+    """``mask`` dilated by one cell in its 26-neighbourhood."""
+    out = mask.copy()
+    for axis in range(3):
+        grown = out.copy()
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        grown[tuple(lo)] |= out[tuple(hi)]
+        grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def _boundary_edges(tri: np.ndarray) -> np.ndarray:
+    """``(B, 2, 3)`` edges shared by an odd number of triangles (vertices at equal
+    positions are one): the rims of holes and open sheets."""
+    from ..geometry import welded_ids
+
+    vid = welded_ids(tri.reshape(-1, 9))
+    a, b = vid, np.roll(vid, -1, axis=1)
+    key = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=-1).reshape(-1, 2)
+    _, first, count = np.unique(key, axis=0, return_index=True, return_counts=True)
+    odd = first[count % 2 == 1]
+    corners = tri.reshape(-1, 3)
+    rows = np.repeat(np.arange(len(tri)) * 3, 3)
+    nxt = rows + (np.arange(vid.size) + 1) % 3
+    this = np.arange(vid.size)
+    return np.stack([corners[this[odd]], corners[nxt[odd]]], axis=1)
+
+
+def _shadow(edges: np.ndarray, direction: np.ndarray, origin, h, shape) -> np.ndarray:
+    """``shape`` bool: cells the boundary ``edges`` swept along ``-direction`` meet
+    (samples every half cell, dilated by one)."""
+    marked = np.zeros(tuple(shape), bool)
+    if len(edges) == 0:
+        return marked
+    reach = np.linalg.norm(shape * h) + h
+    sweep = np.arange(0, reach, h / 2)
+    steps = np.maximum(np.ceil(np.linalg.norm(edges[:, 1] - edges[:, 0], axis=1) / (h / 2)), 1).astype(int)
+    rep = np.repeat(np.arange(len(edges)), steps + 1)
+    s = (np.arange(rep.size) - np.repeat(np.cumsum(steps + 1) - (steps + 1), steps + 1)) / steps[rep]
+    samples = edges[rep, 0] + s[:, None] * (edges[rep, 1] - edges[rep, 0])
+    for chunk in range(0, len(samples), max(1, (1 << 22) // len(sweep))):
+        pts = samples[chunk:chunk + max(1, (1 << 22) // len(sweep))]
+        q = (pts[:, None, :] - sweep[None, :, None] * direction).reshape(-1, 3)
+        ijk = np.floor((q - origin) / h).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
+        marked[tuple(ijk[ok].T)] = True
+    return _grown(marked)
+
+
+def _shifted(mask: np.ndarray, offset, fill: bool) -> np.ndarray:
+    """``out[c] = mask[c + offset]`` for every cell ``c`` (``fill`` beyond the grid)."""
+    out = np.full(mask.shape, fill, bool)
+    src, dst = [], []
+    for o, n in zip(offset, mask.shape):
+        o = int(o)
+        if abs(o) >= n:
+            return out
+        src.append(slice(max(o, 0), n + min(o, 0)))
+        dst.append(slice(max(-o, 0), n - max(o, 0)))
+    out[tuple(dst)] = mask[tuple(src)]
+    return out
+
+
+def _walk(direction: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """From a cell's centre along unit ``direction`` (in cells): ``landing[m - 1]``, the
+    offset of the cell ``m`` cells on, and ``passed[m - 1]``, the offsets of every cell
+    the segment to it passes (sampled finely; the cells' margin covers what falls
+    between samples). The same for every cell: all start at centres."""
+    t = np.linspace(0, steps, 4096 * steps + 1)
+    cells = np.floor(0.5 + t[:, None] * direction[None, :]).astype(np.int64)
+    landing = np.floor(0.5 + np.arange(1, steps + 1)[:, None] * direction[None, :]).astype(np.int64)
+    passed = [np.unique(cells[: 4096 * m + 1], axis=0) for m in range(1, steps + 1)]
+    return landing, passed
+
+
+def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
+    """For each clear cell: ``(steps, successor)``, the first step ``m <= MAX_STEPS``
+    that lands in a clear cell (``successor`` its flat index) or leaves the grid
+    (``-1``); ``steps = -1`` where none (the cell casts a full ray); and ``cast``,
+    whether its segment passes a surface cell (else it crosses nothing)."""
+    shape = clear.shape
+    landing, passed = _walk(direction, MAX_STEPS)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    steps = np.zeros(shape, np.int8)
+    succ = np.full(shape, -1, np.int64)
+    cast = np.zeros(shape, bool)
+    flat = np.arange(clear.size).reshape(shape)
+    ones = np.ones(shape, bool)
+    for m in range(1, MAX_STEPS + 1):
+        o = landing[m - 1]
+        into = _shifted(clear, o, True) & clear & (steps == 0)
+        in_grid = _shifted(ones, o, False)
+        steps[into] = m
+        succ[into & in_grid] = flat[into & in_grid] + int(o @ strides)
+        hits_surface = np.zeros(shape, bool)
+        for v in passed[m - 1]:
+            hits_surface |= _shifted(surface, v, False)
+        cast |= into & hits_surface
+    # No clear cell within reach (a ray running along the surface): a full ray.
+    stuck = clear & (steps == 0)
+    steps[stuck], cast[stuck] = -1, True
+    return steps, succ, cast
+
+
+def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
+                  cast_count: np.ndarray) -> np.ndarray:
+    """``(X*Y*Z,)`` int16 crossings of the ray from each clear cell's centre (``-1``
+    where unknown): the segments' counts summed along the chains by pointer jumping.
+    ``cast_count`` holds each cell's segment count (0 where not cast, ``-1`` where the
+    segment filled its slots)."""
+    value = np.maximum(cast_count.reshape(-1), 0).astype(np.int32)
+    known = (clear & (steps != 0)).reshape(-1) & (cast_count.reshape(-1) >= 0)
+    nxt = succ.reshape(-1).copy()
+    live = np.flatnonzero(nxt >= 0)
+    while live.size:
+        to = nxt[live]
+        value[live] = np.minimum(value[live] + value[to], 255)
+        known[live] &= known[to]
+        nxt[live] = nxt[to]
+        live = live[nxt[live] >= 0]
+    return np.where(known, value, -1).astype(np.int16)
+
+
+def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int = GRID_CELLS) -> SolidCells | None:
+    """The :class:`SolidCells` of the triangles ``coords`` ``(F, 9)`` (padding rows
+    excluded) for unit ``directions`` ``(D, 3)``; ``None`` for a mesh with no extent.
+
+    ``cast(origins (M, 3), directions (M, 3), lengths (M,))`` returns ``(M,)`` distinct
+    crossings of the segments (saturating at :data:`SEGMENT_HITS`).
+    """
+    tri = np.asarray(coords, np.float64).reshape(-1, 3, 3)
+    lo, hi = tri.min(axis=(0, 1)), tri.max(axis=(0, 1))
+    extent = float(np.max(hi - lo))
+    if not np.isfinite(extent) or extent <= 0:
+        return None
+    h = extent / cells
+    origin = lo - (PAD_CELLS + OFFSET) * h
+    shape = np.floor((hi - origin) / h).astype(np.int64) + PAD_CELLS + 1
+    surface = _surface_cells(tri, origin, h, shape)
+    edges = _boundary_edges(tri)
+    directions = np.asarray(directions, np.float64)
+    plans = []
+    shadowed = np.zeros(tuple(shape), bool) if len(edges) else None
+    for d in directions:
+        shadow = _shadow(edges, d, origin, h, shape)
+        if shadowed is not None:
+            shadowed |= shadow
+        clear = ~(surface | shadow)
+        plans.append((clear,) + _chains(clear, surface, d))
+    # One cast for the segments of every direction (one compiled program).
+    rows = [np.flatnonzero(plan[3]) for plan in plans]
+    origins = np.concatenate([origin + (np.stack(np.unravel_index(r, tuple(shape)), axis=1) + 0.5) * h
+                              for r in rows])
+    dirs = np.concatenate([np.broadcast_to(d, (r.size, 3)) for d, r in zip(directions, rows)])
+    steps = np.concatenate([plan[1].reshape(-1)[r] for plan, r in zip(plans, rows)])
+    lengths = np.where(steps > 0, steps * h, np.inf)
+    got = cast(origins, dirs, lengths) if lengths.size else np.zeros(0, np.int64)
+    counts = np.empty((len(directions),) + tuple(shape), np.int16)
+    start = 0
+    for k, (plan, r) in enumerate(zip(plans, rows)):
+        clear, steps, succ, _ = plan
+        cast_count = np.zeros(clear.size, np.int64)
+        part = got[start:start + r.size]
+        start += r.size
+        cast_count[r] = np.where(part >= SEGMENT_HITS, -1, part)
+        counts[k] = _chain_counts(clear, steps, succ, cast_count).reshape(tuple(shape))
+    return SolidCells(origin=origin, size=h, shape=shape, counts=counts,
+                      shadowed=None if shadowed is None else _grown(shadowed))
