@@ -33,9 +33,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--rays-grid", type=int, default=24,
                         help="grid of the table-free comparison (three full rays per point)")
+    parser.add_argument("--meshes", default="bunny,fandisk,rocker-arm")
     parser.add_argument("--quick", action="store_true", help="a 32^3 grid, the bunny only, 3 repeats")
     args = parser.parse_args()
-    meshes = ["bunny", "fandisk", "rocker-arm"]
+    meshes = args.meshes.split(",")
     if args.quick:
         args.grid, args.repeats, meshes = 32, 3, ["bunny"]
     import jax

@@ -12,10 +12,10 @@ import numpy as np
 
 from ..geometry import float_dtype
 from ..rays import Rays, as_points, unchecked_rays
-from .accumulators import coordinate_scale
+from .accumulators import KNearestAccumulator, coordinate_scale
 from .casting import all_hits_of, count_hits
 from .._checks import check_int
-from .driver import DEFAULT_POOL_SIZE, check_query
+from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from .proximity import WithNormals, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive
 from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, solid_cells
@@ -154,11 +154,15 @@ def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, poo
     accel = wrapped.accel
     on_tol, _ = _tolerance(accel, origins)
     rays = unchecked_rays(origins, directions, tmin=-on_tol, tmax=far)
-    hits = all_hits_of(accel, rays, slots, kernel, pool_size)
+    # Counts only: traversal's own t, no smooth re-evaluation of the hits.
+    table = ray_table(accel, rays)
+    acc = KNearestAccumulator(slots, accel.triangles, coordinate_scale(accel, table.dtype))
+    state = trace(accel, table, acc, kernel, pool_size)
+    t, hit = state["t"], state["row"] >= 0
     tol = on_tol[:, None]
-    on_surface = jnp.any(hits.hit & (jnp.abs(hits.t) <= tol), axis=-1)
-    crossings = jnp.sum(hits.hit & (hits.t > tol), axis=-1)
-    return crossings, jnp.sum(hits.hit, axis=-1) >= slots, on_surface
+    on_surface = jnp.any(hit & (jnp.abs(t) <= tol), axis=-1)
+    crossings = jnp.sum(hit & (t > tol), axis=-1)
+    return crossings, jnp.sum(hit, axis=-1) >= slots, on_surface
 
 
 _segment_crossings_jit = jax.jit(_segment_crossings, static_argnames=("slots", "kernel", "pool_size"))
@@ -176,98 +180,101 @@ def _nearest_side(wrapped: WithNormals, points, pool_size: int):
 _nearest_side_jit = jax.jit(_nearest_side, static_argnames=("pool_size",))
 
 
+def _first_known(cells: SolidCells, points: np.ndarray, j: int, known):
+    """``(far, flat, in_grid)``: the first step ``m h`` (``m = 1 .. MAX_STEPS``) from
+    each point along direction ``j`` that lands in a cell where ``known(flat)`` holds,
+    or beyond the grid; ``far = inf`` where none does. All steps at once."""
+    direction = _unit_directions()[j]
+    steps = np.arange(1, MAX_STEPS + 1) * cells.size
+    samples = points[:, None, :] + steps[None, :, None] * direction
+    flat, in_grid = cells.cell_of(samples.reshape(-1, 3))
+    flat, in_grid = flat.reshape(-1, MAX_STEPS), in_grid.reshape(-1, MAX_STEPS)
+    good = ~in_grid | known(flat)
+    first = np.argmax(good, axis=1)
+    pick = np.arange(points.shape[0])
+    found = good[pick, first]
+    far = np.where(found, steps[first], np.inf)
+    return far, np.where(found, flat[pick, first], 0), in_grid[pick, first] & found
+
+
+def _one_segment(cells: SolidCells, points: np.ndarray, limit: int, j: int):
+    """``(ok, far, base)``: for each point, the segment along direction ``j`` to
+    the first cell (``m = 1 .. MAX_STEPS`` cells on) whose counts in every direction
+    are known and below ``limit`` (or beyond the grid: all 0). Its crossings plus
+    ``base[:, k]`` are then the crossings of ray ``k``: for every direction at once,
+    where the segment crosses no shadow (``ok``; always for a mesh without boundary
+    edges). ``ok`` is False where no such cell is within reach."""
+    r = CONTAINS_DIRECTIONS.shape[0]
+    counts = cells.counts.reshape(r, -1)
+    far, flat, in_grid = _first_known(
+        cells, points, j, lambda f: np.all((counts[:, f] >= 0) & (counts[:, f] < limit), axis=0))
+    ok = np.isfinite(far)
+    base = np.where(in_grid[:, None], counts[:, flat].T, 0).astype(np.int64)
+    check = np.flatnonzero(ok)
+    if cells.shadowed is not None and check.size:  # samples every quarter cell along it
+        reach = far[check]
+        quarter = np.arange(int(round(4 * reach.max() / cells.size)) + 1) * cells.size / 4
+        t = np.minimum(quarter[None, :], reach[:, None])
+        samples = points[check][:, None, :] + t[:, :, None] * _unit_directions()[j]
+        sflat, sin = cells.cell_of(samples.reshape(-1, 3))
+        ok[check] = ~np.any((sin & cells.shadowed.reshape(-1)[sflat]).reshape(t.shape), axis=1)
+    return ok, far, base
+
+
 def _steps_to_known(cells: SolidCells, points: np.ndarray, j: int, limit: int):
     """``(far, base)`` for ray ``j`` of each point: the first step ``m h`` (``m = 1 ..
     MAX_STEPS``) along the direction that lands in a cell of known count below
     ``limit``, or leaves the grid (count 0), and that count; ``far = inf`` and count 0
     (a full ray) where none does."""
-    direction = _unit_directions()[j]
     counts = cells.counts[j].reshape(-1)
-    far = np.full(points.shape[0], np.inf)
-    base = np.zeros(points.shape[0], np.int64)
-    todo = np.arange(points.shape[0])
-    for m in range(1, MAX_STEPS + 1):
-        flat, in_grid = cells.cell_of(points[todo] + m * cells.size * direction)
-        count = np.where(in_grid, counts[flat], 0)
-        ok = ~in_grid | ((count >= 0) & (count < limit))
-        far[todo[ok]], base[todo[ok]] = m * cells.size, count[ok]
-        todo = todo[~ok]
-        if todo.size == 0:
-            break
-    return far, base
+    far, flat, in_grid = _first_known(cells, points, j, lambda f: (counts[f] >= 0) & (counts[f] < limit))
+    return far, np.where(in_grid, counts[flat], 0).astype(np.int64)
 
 
-def _one_segment(cells: SolidCells, points: np.ndarray, limit: int):
-    """``(ok, far, base)``: for each point, the segment along the first direction to
-    the first cell (``m = 1 .. MAX_STEPS`` cells on) whose counts in every direction
-    are known and below ``limit`` (or beyond the grid: all 0). Its crossings plus
-    ``base[:, j]`` are then the crossings of ray ``j``: for every direction at once,
-    where the segment crosses no shadow (``ok``; always for a mesh without boundary
-    edges). ``ok`` is False where no such cell is within reach."""
-    direction = _unit_directions()[0]
-    r = CONTAINS_DIRECTIONS.shape[0]
-    counts = cells.counts.reshape(r, -1)
-    n = points.shape[0]
-    far = np.full(n, np.inf)
-    base = np.zeros((n, r), np.int64)
-    ok = np.zeros(n, bool)
-    todo = np.arange(n)
-    for m in range(1, MAX_STEPS + 1):
-        flat, in_grid = cells.cell_of(points[todo] + m * cells.size * direction)
-        count = np.where(in_grid, counts[:, flat], 0)
-        found = ~in_grid | np.all((count >= 0) & (count < limit), axis=0)
-        far[todo[found]], base[todo[found]], ok[todo[found]] = m * cells.size, count[:, found].T, True
-        todo = todo[~found]
-        if todo.size == 0:
-            break
-    if cells.shadowed is not None:  # samples every quarter cell along the segment
-        shadowed = cells.shadowed.reshape(-1)
-        check = np.flatnonzero(ok)
-        for k in range(4 * MAX_STEPS + 1):
-            t = np.minimum(k * cells.size / 4, far[check])
-            flat, in_grid = cells.cell_of(points[check] + t[:, None] * direction)
-            ok[check[in_grid & shadowed[flat]]] = False
-            check = check[(k * cells.size / 4 < far[check]) & ok[check]]
-            if check.size == 0:
-                break
-    return ok, far, base
-
-
-def _tabulated(wrapped, cells: SolidCells, points: jax.Array, max_hits: int, kernel: str,
+def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, kernel: str,
                pool_size: int) -> Containment:
-    """Eager containment by the table (module :mod:`jaxcast.query.solid_cells`): each
-    of a point's three votes is read from its cell where the cell's count for that
-    direction is known (and well below ``max_hits``). A point missing votes casts one
-    short segment to a cell known in every direction, which gives all three where it
-    crosses no shadow; else the missing votes are cast one direction at a time (short
-    segments to known cells, full rays where none is near), only as many as the
-    majority needs. Points whose rays fill their slots take three full rays."""
-    values = np.asarray(points)
+    """Eager containment by the table (module :mod:`jaxcast.query.solid_cells`) of host
+    points ``values`` (in the compute dtype): each of a point's three votes is read
+    from its cell where the cell's count for that direction is known (and below
+    ``max_hits // 2``). A point missing votes casts one short segment to a cell known
+    in every direction, which gives all three where it crosses no shadow; else the
+    missing votes are cast one direction at a time (short segments to known cells,
+    full rays where none is near), only as many as the majority needs. Points whose
+    rays fill their slots take three full rays."""
     n, r = values.shape[0], CONTAINS_DIRECTIONS.shape[0]
+    dirs = _unit_directions()
     limit = max_hits // 2
     inside = np.zeros(n, bool)
     undecided = np.zeros(n, bool)
     # Points beyond the grid are outside the mesh's box: outside. (A box test in the
-    # points' own precision first, a cell's margin wide, keeps the rest few.)
+    # points' own precision first; the grid is two cells wider than the box.)
     lo, hi = cells.origin, cells.origin + cells.shape * cells.size
     rows = np.flatnonzero(np.all((values >= lo.astype(values.dtype)) & (values <= hi.astype(values.dtype)), axis=1))
-    host = np.zeros((n, 3))
-    host[rows] = values[rows]
-    flat, in_grid = cells.cell_of(host[rows])
-    rows, flat = rows[in_grid], flat[in_grid]
+    host = values[rows].astype(np.float64)
+    flat, in_grid = cells.cell_of(host)
+    rows, host, flat = rows[in_grid], host[in_grid], flat[in_grid]
     count = cells.counts.reshape(r, -1)[:, flat].astype(np.int64)
     free = (count >= 0) & (count < limit)
-    votes_in = np.sum(free & (count % 2 == 1), axis=0)
-    votes_out = np.sum(free & (count % 2 == 0), axis=0)
-    cast = np.zeros(rows.size, bool)  # cast a ray: check the nearest feature's side too
-    on_surface = np.zeros(rows.size, bool)
-    retry = np.zeros(rows.size, bool)
+    odd = (count % 2 == 1)
+    votes_in = np.sum(free & odd, axis=0)
+    inside[rows] = 2 * votes_in > r  # every vote free: the majority; others below
+    missing = np.flatnonzero(~np.all(free, axis=0))
+    if missing.size == 0:
+        return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
+    # From here on only the points missing votes (``m`` of them).
+    rows, host, free = rows[missing], host[missing], free[:, missing]
+    votes_in = votes_in[missing]
+    votes_out = np.sum(free & ~odd[:, missing], axis=0)
+    m = missing.size
+    cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
+    on_surface = np.zeros(m, bool)
+    retry = np.zeros(m, bool)
     slots = min(SEGMENT_HITS, max_hits)
-    dtype = points.dtype
+    dtype = values.dtype
 
     def crossings_of(sel, direction, far):
         got = dispatch(_segment_crossings_jit, wrapped,
-                       (points[rows[sel]], jnp.asarray(direction, dtype), jnp.asarray(far, dtype)),
+                       (values[rows[sel]], direction.astype(dtype), far.astype(dtype)),
                        slots=slots, kernel=kernel, pool_size=pool_size)
         crossings, full, hit_surface = (np.array(x) for x in got)
         retry[sel] |= full
@@ -275,45 +282,59 @@ def _tabulated(wrapped, cells: SolidCells, points: jax.Array, max_hits: int, ker
         on_surface[sel] |= hit_surface
         return crossings, full
 
-    missing = np.flatnonzero(~np.all(free, axis=0))
-    if missing.size:
-        ok, far, base = _one_segment(cells, host[rows[missing]], limit)
-        sel = missing[ok]
-        if sel.size:
-            crossings, full = crossings_of(sel, np.broadcast_to(_unit_directions()[0], (sel.size, 3)), far[ok])
-            total = crossings[:, None] + base[ok]
-            valid = ~full[:, None] & (total < limit)
-            votes_in[sel] = np.sum(valid & (total % 2 == 1), axis=1)
-            votes_out[sel] = np.sum(valid & (total % 2 == 0), axis=1)
-            retry[sel] |= ~np.all(valid, axis=1)
-            free[:, sel] = True
-    for _ in range(r):
-        # Short of a majority: cast the first missing direction of each such point.
-        need = np.flatnonzero((2 * np.maximum(votes_in, votes_out) <= r) & ~retry & ~np.all(free, axis=0))
-        if need.size == 0:
+    direction = np.zeros(m, np.int64)
+    far = np.full(m, np.inf)
+    base = np.zeros((m, r), np.int64)
+    ok = np.zeros(m, bool)
+    for j in range(r):  # the first direction whose segment crosses no shadow
+        todo = np.flatnonzero(~ok)
+        if todo.size == 0:
             break
-        j = np.argmin(free[:, need], axis=0)
+        got_ok, got_far, got_base = _one_segment(cells, host[todo], limit, j)
+        hit = todo[got_ok]
+        direction[hit], far[hit], base[hit], ok[hit] = j, got_far[got_ok], got_base[got_ok], True
+    sel = np.flatnonzero(ok)
+    if sel.size:
+        crossings, full = crossings_of(sel, dirs[direction[sel]], far[sel])
+        total = crossings[:, None] + base[sel]
+        valid = ~full[:, None] & (total < limit)
+        votes_in[sel] = np.sum(valid & (total % 2 == 1), axis=1)
+        votes_out[sel] = np.sum(valid & (total % 2 == 0), axis=1)
+        retry[sel] |= ~np.all(valid, axis=1)
+        free[:, sel] = True
+    pending = np.flatnonzero((2 * np.maximum(votes_in, votes_out) <= r) & ~retry)
+    seg_far = np.full((r, pending.size), np.inf)
+    seg_base = np.zeros((r, pending.size), np.int64)
+    for k in range(r):
+        mine = np.flatnonzero(~free[k, pending])
+        seg_far[k, mine], seg_base[k, mine] = _steps_to_known(cells, host[pending[mine]], k, limit)
+    for _ in range(r):
+        # Short of a majority: cast one missing direction of each such point, a short
+        # segment before a full ray.
+        open_ = (2 * np.maximum(votes_in[pending], votes_out[pending]) <= r) & ~retry[pending]
+        open_ &= ~np.all(free[:, pending], axis=0)
+        if not open_.any():
+            break
+        at = np.flatnonzero(open_)
+        need = pending[at]
+        j = np.argmin(np.where(free[:, need], np.inf, np.nan_to_num(seg_far[:, at], posinf=1e300)), axis=0)
         free[j, need] = True
-        far, base = np.empty(need.size), np.empty(need.size, np.int64)
-        for k in range(r):
-            mine = j == k
-            if mine.any():
-                far[mine], base[mine] = _steps_to_known(cells, host[rows[need[mine]]], k, limit)
-        crossings, full = crossings_of(need, _unit_directions()[j], far)
-        crossings = crossings + base
+        crossings, full = crossings_of(need, dirs[j], seg_far[j, at])
+        crossings = crossings + seg_base[j, at]
         full |= crossings >= limit
         votes_in[need] += ~full & (crossings % 2 == 1)
         votes_out[need] += ~full & (crossings % 2 == 0)
         retry[need] |= full
-    inside[rows] = on_surface | (votes_in > votes_out)
-    near_rows = rows[cast & ~retry]
-    if near_rows.size:
-        near, side = (np.asarray(x) for x in dispatch(_nearest_side_jit, wrapped, points[near_rows],
+    decided = on_surface | (votes_in > votes_out)
+    near_sel = np.flatnonzero(cast & ~retry)
+    if near_sel.size:
+        near, side = (np.asarray(x) for x in dispatch(_nearest_side_jit, wrapped, values[rows[near_sel]],
                                                       pool_size=pool_size))
-        inside[near_rows] = np.where(near, side, inside[near_rows])
+        decided[near_sel] = np.where(near, side, decided[near_sel])
+    inside[rows] = decided
     full_rows = rows[retry]
     if full_rows.size:
-        got = _full_rays(wrapped, points[full_rows], max_hits, kernel, pool_size)
+        got = _full_rays(wrapped, jnp.asarray(values[full_rows]), max_hits, kernel, pool_size)
         inside[full_rows], undecided[full_rows] = (np.asarray(x) for x in got)
     return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
 
@@ -322,34 +343,44 @@ def _one_device(points: Any) -> bool:
     return not isinstance(points, jax.Array) or len(points.sharding.device_set) == 1
 
 
+# Batches at least this large use the table by default (``table=None``): building it
+# costs about as much as this many points' rays.
+TABLE_MIN_POINTS = 1 << 14
+
+
 def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
-                pool_size: int = DEFAULT_POOL_SIZE, table: bool = True) -> Containment:
+                pool_size: int = DEFAULT_POOL_SIZE, table: bool | None = None) -> Containment:
     """:func:`contains` with the points whose vote tied reported as ``undecided``.
 
     Arguments as in :func:`contains`. Returns :class:`Containment` with ``(N,)`` fields.
     """
     pool_size = check_query(accel, kernel, pool_size)
     max_hits = check_int("max_hits", max_hits)
-    if not isinstance(table, (bool, np.bool_)):
-        raise ValueError(f"table must be True or False, got {table!r}")
+    if table is not None and not isinstance(table, (bool, np.bool_)):
+        raise ValueError(f"table must be None, True or False, got {table!r}")
     points = as_points("points", points)
-    if points.shape[0] == 0:
+    n = points.shape[0]
+    if n == 0:
         return Containment(jnp.zeros((0,), bool), jnp.zeros((0,), bool))
-    if not isinstance(points, jax.core.Tracer):
-        points = jnp.asarray(points, jnp.result_type(float_dtype(points), accel.triangles.coords.dtype))
+    dtype = jnp.result_type(float_dtype(points), accel.triangles.coords.dtype)
     wrapped = with_normals(accel)
-    if table and not is_traced(accel) and not isinstance(points, jax.core.Tracer) and _one_device(points):
+    use_table = (n >= TABLE_MIN_POINTS) if table is None else bool(table)
+    if (use_table and not is_traced(accel) and not isinstance(points, jax.core.Tracer)
+            and _one_device(points)):
         # Concrete values even while a caller's jit traces (closed-over constants).
         with jax.ensure_compile_time_eval():
             cells = _solid_cells_of(accel, kernel)
             if cells is not None:
-                return _tabulated(wrapped, cells, points, max_hits, kernel, pool_size)
+                return _tabulated(wrapped, cells, np.asarray(points).astype(dtype, copy=False),
+                                  max_hits, kernel, pool_size)
+    if not isinstance(points, jax.core.Tracer):
+        points = jnp.asarray(points, dtype)
     inside, undecided = _full_rays(wrapped, points, max_hits, kernel, pool_size)
     return Containment(inside=inside, undecided=undecided)
 
 
 def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
-             pool_size: int = DEFAULT_POOL_SIZE, table: bool = True) -> jax.Array:
+             pool_size: int = DEFAULT_POOL_SIZE, table: bool | None = None) -> jax.Array:
     """``(N,)`` bool: each of ``points`` ``(N, 3)`` lies inside the closed mesh.
 
     Method: from each point, three rays in fixed, well-separated directions

@@ -30,7 +30,7 @@ __all__ = ["SolidCells", "solid_cells", "GRID_CELLS", "MAX_STEPS", "SEGMENT_HITS
 
 # Cells along the longest side of the mesh's box: the shell of surface cells whose
 # points still cast (short) rays is a few cells thick.
-GRID_CELLS = 128
+GRID_CELLS = 256
 # Steps of one cell a chain (or a point's segment) takes to reach a clear cell.
 MAX_STEPS = 8
 # Slots of the segments' crossing counts: a segment a few cells long crosses few sheets.
@@ -51,8 +51,8 @@ class SolidCells(NamedTuple):
       origin: ``(3,)`` float64 corner of cell ``(0, 0, 0)``.
       size: the cells' side ``h``.
       shape: ``(3,)`` cells per axis.
-      counts: ``(D, X, Y, Z)`` int16: crossings of the ray along direction ``k`` from
-        the cell's centre (capped at 255); ``-1`` where the cell is not clear for that
+      counts: ``(D, X, Y, Z)`` int8: crossings of the ray along direction ``k`` from
+        the cell's centre (capped at 127); ``-1`` where the cell is not clear for that
         direction or its chain is unknown.
       shadowed: ``(X, Y, Z)`` bool, the shadows of every direction grown by one more
         cell (a segment whose samples avoid it crosses no shadow); ``None`` for a mesh
@@ -67,14 +67,16 @@ class SolidCells(NamedTuple):
 
     def cell_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(flat index, in grid)`` of the cells of ``points`` ``(N, 3)``."""
-        ijk = np.floor((np.asarray(points, np.float64) - self.origin) / self.size)
+        ijk = np.floor((np.asarray(points, np.float64) - self.origin) / self.size).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < self.shape), axis=1)
-        ijk = np.where(inside[:, None], ijk, 0).astype(np.int64)
-        return np.ravel_multi_index(ijk.T, tuple(self.shape)), inside
+        flat = (ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]
+        return np.where(inside, flat, 0), inside
 
 
 def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndarray) -> np.ndarray:
-    """``shape`` bool: cells (grown by ``MARGIN``) that a triangle's box and plane meet."""
+    """``shape`` bool: cells (grown by ``MARGIN``) that a triangle meets (separating
+    axis test: the cell's axes, the triangle's normal, and the nine edge x axis
+    crossings)."""
     margin = MARGIN * h
     lo = np.floor((tri.min(axis=1) - margin - origin) / h).astype(np.int64)
     hi = np.floor((tri.max(axis=1) + margin - origin) / h).astype(np.int64)
@@ -100,7 +102,21 @@ def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndar
         ijk = lo[rep] + np.stack([local // (sy * sz), (local // sz) % sy, local % sz], axis=1)
         centre = origin + (ijk + 0.5) * h
         near = np.abs(np.einsum("ij,ij->i", n[rep], centre) - offset[rep]) <= reach[rep]
-        marked[np.ravel_multi_index(ijk[near].T, tuple(shape))] = True
+        rep, ijk, centre = rep[near], ijk[near], centre[near]
+        # The separating axes edge x cell axis (the box's axes and the plane's are
+        # tested above): what is left meets the grown cell.
+        corners = tri[rep] - centre[:, None, :]  # (P, 3, 3) relative to the cell's centre
+        meets = np.ones(rep.size, bool)
+        for e in range(3):
+            edge = corners[:, (e + 1) % 3] - corners[:, e]
+            for k in range(3):
+                axis = np.zeros_like(edge)  # edge x unit vector k
+                axis[:, (k + 1) % 3] = edge[:, (k + 2) % 3]
+                axis[:, (k + 2) % 3] = -edge[:, (k + 1) % 3]
+                p = np.einsum("pvi,pi->pv", corners, axis)
+                r = (h / 2 + margin) * np.abs(axis).sum(axis=1)
+                meets &= (p.min(axis=1) <= r) & (p.max(axis=1) >= -r)
+        marked[np.ravel_multi_index(ijk[meets].T, tuple(shape))] = True
     return marked.reshape(tuple(shape))
 
 
@@ -213,7 +229,7 @@ def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
 
 def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
                   cast_count: np.ndarray) -> np.ndarray:
-    """``(X*Y*Z,)`` int16 crossings of the ray from each clear cell's centre (``-1``
+    """``(X*Y*Z,)`` int8 crossings of the ray from each clear cell's centre (``-1``
     where unknown): the segments' counts summed along the chains by pointer jumping.
     ``cast_count`` holds each cell's segment count (0 where not cast, ``-1`` where the
     segment filled its slots)."""
@@ -223,11 +239,11 @@ def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
     live = np.flatnonzero(nxt >= 0)
     while live.size:
         to = nxt[live]
-        value[live] = np.minimum(value[live] + value[to], 255)
+        value[live] = np.minimum(value[live] + value[to], 127)
         known[live] &= known[to]
         nxt[live] = nxt[to]
         live = live[nxt[live] >= 0]
-    return np.where(known, value, -1).astype(np.int16)
+    return np.where(known, value, -1).astype(np.int8)
 
 
 def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int = GRID_CELLS) -> SolidCells | None:
@@ -264,7 +280,7 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int = G
     steps = np.concatenate([plan[1].reshape(-1)[r] for plan, r in zip(plans, rows)])
     lengths = np.where(steps > 0, steps * h, np.inf)
     got = cast(origins, dirs, lengths) if lengths.size else np.zeros(0, np.int64)
-    counts = np.empty((len(directions),) + tuple(shape), np.int16)
+    counts = np.empty((len(directions),) + tuple(shape), np.int8)
     start = 0
     for k, (plan, r) in enumerate(zip(plans, rows)):
         clear, steps, succ, _ = plan
