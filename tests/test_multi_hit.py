@@ -147,6 +147,10 @@ def test_containment_reports_undecided_points():
     np.testing.assert_array_equal(np.asarray(got.inside)[N - 8:], False)  # undecided: outside
     np.testing.assert_array_equal(np.asarray(jc.contains(jc.BVH.build(mesh), points)),
                                   np.asarray(got.inside))
+    # Through the solid-cell table (open sheets: shadows, saturated counts): the same votes.
+    tabled = jc.containment(jc.BVH.build(mesh), points, table=True)
+    np.testing.assert_array_equal(np.asarray(tabled.undecided), undecided_ref)
+    np.testing.assert_array_equal(np.asarray(tabled.inside), np.asarray(got.inside))
 
 
 def test_bad_input_names_the_argument():

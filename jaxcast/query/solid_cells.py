@@ -28,9 +28,11 @@ import numpy as np
 
 __all__ = ["SolidCells", "solid_cells", "GRID_CELLS", "MAX_STEPS", "SEGMENT_HITS"]
 
-# Cells along the longest side of the mesh's box: the shell of surface cells whose
-# points still cast (short) rays is a few cells thick.
-GRID_CELLS = 256
+# Cells along the longest side of the mesh's box: twice the square root of the
+# triangle count (surface cells then number about a few per triangle), within these
+# bounds. Points in the shell of surface cells still cast (short) rays; the table's
+# build time and memory grow with the cube.
+GRID_CELLS = (32, 256)
 # Steps of one cell a chain (or a point's segment) takes to reach a clear cell.
 MAX_STEPS = 8
 # Slots of the segments' crossing counts: a segment a few cells long crosses few sheets.
@@ -246,9 +248,10 @@ def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
     return np.where(known, value, -1).astype(np.int8)
 
 
-def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int = GRID_CELLS) -> SolidCells | None:
+def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | None = None) -> SolidCells | None:
     """The :class:`SolidCells` of the triangles ``coords`` ``(F, 9)`` (padding rows
-    excluded) for unit ``directions`` ``(D, 3)``; ``None`` for a mesh with no extent.
+    excluded) for unit ``directions`` ``(D, 3)``, ``cells`` along the longest side of
+    their box (default: from :data:`GRID_CELLS`); ``None`` for a mesh with no extent.
 
     ``cast(origins (M, 3), directions (M, 3), lengths (M,))`` returns ``(M,)`` distinct
     crossings of the segments (saturating at :data:`SEGMENT_HITS`).
@@ -258,6 +261,8 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int = G
     extent = float(np.max(hi - lo))
     if not np.isfinite(extent) or extent <= 0:
         return None
+    if cells is None:
+        cells = int(np.clip(2 * np.sqrt(len(tri)), *GRID_CELLS))
     h = extent / cells
     origin = lo - (PAD_CELLS + OFFSET) * h
     shape = np.floor((hi - origin) / h).astype(np.int64) + PAD_CELLS + 1

@@ -1,0 +1,70 @@
+"""jc.contains through its solid-cell table (jaxcast.query.solid_cells) against a float64
+winding number, analytic solids, and the same query without the table."""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pytest
+import trimesh
+
+import jaxcast as jc
+from conftest import N_RAYS
+from jaxcast.testing import winding_number
+
+solid_cells = importlib.import_module("jaxcast.query.solid_cells")
+containment_module = importlib.import_module("jaxcast.query.containment")
+
+
+@pytest.mark.xla_numerics
+def test_table_matches_winding_number_and_rays_on_a_cad_mesh(fandisk_tm, fandisk_bvh, monkeypatch):
+    """Points in and around fandisk (closed, large flat faces) and points 1e-3 of the
+    diagonal off its surface, where the table's surface cells send them to short
+    segments: the table's answers are the float64 winding number's and the rays'."""
+    monkeypatch.setattr(solid_cells, "GRID_CELLS", (40, 40))  # a small table: cheap to build
+    tm = fandisk_tm
+    rng = np.random.default_rng(11)
+    lo, hi = tm.bounds
+    box = rng.uniform(lo - 0.15 * (hi - lo), hi + 0.15 * (hi - lo), (N_RAYS - 256, 3))
+    s, face = trimesh.sample.sample_surface(tm, 256, seed=12)
+    off = 1e-3 * np.linalg.norm(hi - lo) * rng.choice([-1.0, 1.0], (256, 1))
+    points = np.concatenate([box, s + off * tm.face_normals[face]]).astype(np.float32)
+    truth = winding_number(tm.vertices, tm.faces, points.astype(np.float64)) > 0.5
+    got = jc.containment(fandisk_bvh, points, table=True)
+    np.testing.assert_array_equal(np.asarray(got.inside), truth)
+    assert not np.asarray(got.undecided).any()
+    np.testing.assert_array_equal(np.asarray(jc.contains(fandisk_bvh, points, table=False)), truth)
+    # The table is built once per accelerator and kernel, then reused.
+    table = containment_module._solid_cells_of(fandisk_bvh, "watertight")
+    jc.contains(fandisk_bvh, points[:8], table=True)
+    assert containment_module._solid_cells_of(fandisk_bvh, "watertight") is table
+
+
+def test_table_cavity_is_outside_and_far_points_are_free():
+    """A box with a box-shaped cavity (inner shell reversed): points in the cavity are
+    outside, points in the wall inside, points beyond the box outside; every point in
+    a cell away from the walls is answered without a ray."""
+    outer = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
+    inner = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    inner.invert()
+    tm = trimesh.util.concatenate([outer, inner])
+    bvh = jc.BVH.build(jc.Mesh(tm.vertices.astype(np.float32), tm.faces))
+    rng = np.random.default_rng(13)
+    points = rng.uniform(-1.3, 1.3, (N_RAYS, 3)).astype(np.float32)
+    far = np.abs(points).max(axis=1)
+    keep = (np.abs(far - 1.0) > 1e-3) & (np.abs(far - 0.5) > 1e-3)
+    points = points[keep]
+    radius = np.abs(points).max(axis=1)
+    truth = (radius < 1.0) & (radius > 0.5)
+    np.testing.assert_array_equal(np.asarray(jc.contains(bvh, points, table=True)), truth)
+    cells = containment_module._solid_cells_of(bvh, "watertight")
+    assert cells.shadowed is None  # closed: no boundary edges, no shadows
+    flat, in_grid = cells.cell_of(points)
+    known = np.all(cells.counts.reshape(3, -1)[:, flat] >= 0, axis=0)
+    assert known[in_grid].mean() > 0.7  # most points need no ray at all
+
+
+def test_table_argument_is_checked(fandisk_bvh):
+    with pytest.raises(ValueError, match="table"):
+        jc.contains(fandisk_bvh, np.zeros((2, 3)), table="yes")
