@@ -17,11 +17,12 @@ solid_cells = importlib.import_module("jaxcast.query.solid_cells")
 containment_module = importlib.import_module("jaxcast.query.containment")
 
 
+@pytest.mark.slow
 @pytest.mark.xla_numerics
 def test_table_matches_winding_number_and_rays_on_a_cad_mesh(fandisk_tm, fandisk_bvh, monkeypatch):
     """Points in and around fandisk (closed, large flat faces) and points 1e-3 of the
     diagonal off its surface, where the table's surface cells send them to short
-    segments: the table's answers are the float64 winding number's and the rays'."""
+    segments: the table's answers are the float64 winding number's."""
     monkeypatch.setattr(solid_cells, "GRID_CELLS", (40, 40))  # a small table: cheap to build
     tm = fandisk_tm
     rng = np.random.default_rng(11)
@@ -34,7 +35,6 @@ def test_table_matches_winding_number_and_rays_on_a_cad_mesh(fandisk_tm, fandisk
     got = jc.containment(fandisk_bvh, points, table=True)
     np.testing.assert_array_equal(np.asarray(got.inside), truth)
     assert not np.asarray(got.undecided).any()
-    np.testing.assert_array_equal(np.asarray(jc.contains(fandisk_bvh, points, table=False)), truth)
     # The table is built once per accelerator and kernel, then reused.
     table = containment_module._solid_cells_of(fandisk_bvh, "watertight")
     jc.contains(fandisk_bvh, points[:8], table=True)

@@ -1,5 +1,7 @@
 """Inside/outside tests: parity rays from each point, and the side of the nearest
-feature where the point is too close to the surface for a ray to tell.
+feature where the point is too close to the surface for a ray to tell; on eager calls
+most points' votes come from a per-accelerator table of the rays' crossing counts
+(:mod:`jaxcast.query.solid_cells`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from .proximity import WithNormals, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive
 from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, solid_cells
 
-__all__ = ["contains", "containment", "Containment", "CONTAINS_DIRECTIONS"]
+__all__ = ["contains", "containment", "Containment", "CONTAINS_DIRECTIONS", "TABLE_MIN_POINTS"]
 
 # Directions of the containment rays: fixed (reproducible), far from the axes, the
 # diagonals and each other, so a point's three rays rarely meet special geometry at
@@ -51,13 +53,9 @@ class Containment(NamedTuple):
     undecided: jax.Array
 
 
-def _ray_votes(wrapped: WithNormals, batch, max_hits: int, slots: int, kernel: str,
+def _ray_votes(wrapped: WithNormals, points: jax.Array, max_hits: int, kernel: str,
                pool_size: int):
-    """Votes of each point's three rays: ray ``j`` of point ``i`` runs to ``far[i, j]``
-    (``inf``: a full ray) and ``base[i, j]`` crossings lie beyond it (the tabulated
-    count of where it ends, see :mod:`jaxcast.query.solid_cells`). Returns ``(inside,
-    undecided, retry)``, ``retry`` where a ray filled its ``slots < max_hits``."""
-    points, far, base = batch
+    """``(inside, undecided)`` from the votes of each point's three full rays."""
     accel, normals = wrapped.accel, wrapped.normals
     dtype = jnp.result_type(points.dtype, accel.triangles.coords.dtype)
     points = jax.lax.stop_gradient(points).astype(dtype)
@@ -67,22 +65,19 @@ def _ray_votes(wrapped: WithNormals, batch, max_hits: int, slots: int, kernel: s
     eps = float(np.finfo(dtype).eps)
     # Rounding in the kernels is relative to the mesh's and this point's coordinates
     # (a per-point scale: one far point must not widen every other point's tolerance).
-    own = jnp.max(jnp.abs(points), axis=1)
-    on_tol = NEAR_SURFACE_ULPS * eps * (coordinate_scale(accel, dtype) + own)
+    on_tol, own = _tolerance(accel, points)
     origins = jnp.tile(points, (r, 1))  # ray j of point i is row j * n + i
     directions = jnp.repeat(dirs, n, axis=0)
     # tmin < 0 so that a point on the surface sees that surface at |t| <= on_tol,
     # whatever the sign its rounding gives t.
-    rays = unchecked_rays(origins, directions, tmin=-jnp.tile(on_tol, r),
-                          tmax=far.T.reshape(-1).astype(dtype))
-    hits = all_hits_of(accel, rays, slots, kernel, pool_size)
-    t = hits.t.reshape(r, n, slots)
-    found = hits.hit.reshape(r, n, slots)
+    rays = unchecked_rays(origins, directions, tmin=-jnp.tile(on_tol, r))
+    hits = all_hits_of(accel, rays, max_hits, kernel, pool_size)
+    t = hits.t.reshape(r, n, max_hits)
+    found = hits.hit.reshape(r, n, max_hits)
     tol = on_tol[None, :, None]
     on_surface = jnp.any(found & (jnp.abs(t) <= tol), axis=(0, 2))
-    crossings = jnp.sum(found & (t > tol), axis=-1) + base.T
-    full = jnp.sum(found, axis=-1) >= slots
-    saturated = full | (crossings >= max_hits)
+    crossings = jnp.sum(found & (t > tol), axis=-1)
+    saturated = jnp.sum(found, axis=-1) >= max_hits
     odd = (crossings % 2 == 1) & ~saturated
     even = (crossings % 2 == 0) & ~saturated
     votes_in, votes_out = jnp.sum(odd, axis=0), jnp.sum(even, axis=0)
@@ -96,11 +91,10 @@ def _ray_votes(wrapped: WithNormals, batch, max_hits: int, slots: int, kernel: s
     near = sd < jnp.inf
     inside = jnp.where(near, sd <= 2 * eps * own, inside)
     undecided = undecided & ~near
-    retry = ~near & jnp.any(full, axis=0) if slots < max_hits else jnp.zeros((n,), bool)
-    return inside, undecided, retry
+    return inside, undecided
 
 
-_ray_votes_jit = jax.jit(_ray_votes, static_argnames=("max_hits", "slots", "kernel", "pool_size"))
+_ray_votes_jit = jax.jit(_ray_votes, static_argnames=("max_hits", "kernel", "pool_size"))
 
 
 def _unit_directions() -> np.ndarray:
@@ -109,13 +103,9 @@ def _unit_directions() -> np.ndarray:
 
 def _full_rays(wrapped, points, max_hits, kernel, pool_size):
     """Three full rays per point (no table): inside a caller's ``jit``, for sharded
-    points, and for points whose rays the table cannot shorten."""
-    n, r = points.shape[0], CONTAINS_DIRECTIONS.shape[0]
-    far = jnp.full((n, r), jnp.inf, points.dtype)
-    base = jnp.zeros((n, r), jnp.int32)
-    inside, undecided, _ = dispatch(_ray_votes_jit, wrapped, (points, far, base), max_hits=max_hits,
-                                    slots=max_hits, kernel=kernel, pool_size=pool_size)
-    return inside, undecided
+    points, small batches, and the points the table leaves to them."""
+    return dispatch(_ray_votes_jit, wrapped, points, max_hits=max_hits, kernel=kernel,
+                    pool_size=pool_size)
 
 
 _CELLS: dict = {}
@@ -403,9 +393,34 @@ def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "wate
     unspecified answers near their holes. :func:`containment` also reports which points
     were undecided.
 
+    The solid-cell table (:mod:`jaxcast.query.solid_cells`, ``docs/occupancy.md``):
+    on an eager call (concrete accelerator and points on one device) the three rays'
+    crossing counts are tabulated once per accelerator and kernel on a grid of cells
+    over the mesh's box (built at the first such call and kept while the accelerator
+    lives). A point in a cell whose counts are known takes its votes from the table
+    without a ray; a point beyond the grid (outside the mesh's box) is outside; points
+    in cells the surface (or, for an open mesh, a hole's shadow) touches cast short
+    segments to known cells, or the full rays, as above. The answers are those of the
+    rays (up to rounding, and except that for an open mesh a point outside the box is
+    outside whatever its rays meet through a hole).
+
+    Args:
+      accel: an accelerator (:class:`jaxcast.BVH`, ...).
+      points: ``(N, 3)``.
+      max_hits: slots per full ray (static); a ray with at least that many crossings
+        abstains. The table answers only from counts below ``max_hits // 2``.
+      kernel: ``"watertight"`` (default) or ``"moller"``.
+      pool_size: lanes traced at once (static).
+      table: ``None`` (default): use the table for batches of at least
+        :data:`TABLE_MIN_POINTS` points; ``True`` / ``False``: always / never. Inside
+        ``jit`` with traced points or a traced (refit) accelerator, and for points
+        sharded over several devices, there is no table: every point casts its three
+        full rays.
+
     ``points`` outside ``jit`` must be finite ``(N, 3)`` (``ValueError`` naming
-    ``points`` otherwise); inside ``jit`` a NaN point is outside. Not differentiable
-    (the answer is discrete).
+    ``points`` otherwise; ``table`` other than ``None``, ``True``, ``False`` raises a
+    ``ValueError`` naming it); inside ``jit`` a NaN point is outside. Not
+    differentiable (the answer is discrete).
     """
     return containment(accel, points, max_hits=max_hits, kernel=kernel,
                        pool_size=pool_size, table=table).inside

@@ -22,7 +22,7 @@ the box and crosses nothing more.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
