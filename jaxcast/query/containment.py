@@ -333,8 +333,8 @@ def _one_device(points: Any) -> bool:
     return not isinstance(points, jax.Array) or len(points.sharding.device_set) == 1
 
 
-# Batches at least this large use the table by default (``table=None``): building it
-# costs about as much as this many points' rays.
+# Batches at least this large use the table by default (``table=None``), so that small
+# batches (single points, tests) do not pay for building it.
 TABLE_MIN_POINTS = 1 << 14
 
 

@@ -1,13 +1,14 @@
 """Solid cells: the parity of each containment ray, tabulated once per accelerator on a
 regular grid of cells, so :func:`jaxcast.contains` answers most points by a lookup.
 
-For direction ``d`` (each of :data:`jaxcast.CONTAINS_DIRECTIONS`), the parity of the
+For direction ``d`` (each of :data:`jaxcast.query.CONTAINS_DIRECTIONS`), the parity of the
 ray from ``p`` along ``d`` changes only where ``p`` crosses the surface, or, for a mesh
 with boundary edges (holes, open sheets), where the ray sweeps over such an edge: on
 the *shadow* of the boundary, the boundary swept backwards along ``-d``. A cell touched
-by neither (conservatively: a triangle's plane within its box and margin; the shadow
-sampled at half a cell and dilated by one) is *clear* for ``d``: every point in it has
-the same parity, and the same crossing count up to silhouettes.
+by neither (conservatively: a separating-axis test of each triangle against the cell
+grown by ``MARGIN``; the shadow sampled every half cell and grown by one cell) is
+*clear* for ``d``: every point in it has the same parity, and the same crossing count
+up to silhouettes.
 
 The parity of a clear cell's centre ``c`` is that of ``c``'s ray: the crossings of a
 segment ``c -> c + m h d`` (``h`` the cell size, ``m >= 1`` the first step that lands in
