@@ -10,6 +10,7 @@ module                 concern
 ``casting``            the public ray queries
 ``proximity``          the public point queries (closest point, signed distance)
 ``containment``        inside/outside of points (parity rays, nearest feature's side)
+``solid_cells``        the per-accelerator table of containment rays' crossing counts
 ``normals``            geometric and interpolated normals at hits
 ``spawn``              secondary rays off the surface
 =====================  ==============================================================
