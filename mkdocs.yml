@@ -65,7 +65,7 @@ nav:
       - For trimesh users: trimesh.md
       - For Open3D users: open3d.md
       # Pages other branches add; each goes in the nav with its file:
-      # - Occupancy: occupancy.md
+      - Occupancy (contains): occupancy.md
       # - Instances: instances.md
   - Examples: examples.md
   - Benchmarks:

@@ -1,5 +1,7 @@
 """Inside/outside tests: parity rays from each point, and the side of the nearest
-feature where the point is too close to the surface for a ray to tell.
+feature where the point is too close to the surface for a ray to tell; on eager calls
+most points' votes come from a per-accelerator table of the rays' crossing counts
+(:mod:`jaxcast.query.solid_cells`).
 """
 
 from __future__ import annotations
@@ -11,15 +13,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import float_dtype
-from ..rays import flat_points, unchecked_rays, unflatten
-from .accumulators import coordinate_scale
-from .casting import all_hits_of
+from ..rays import Rays, flat_points, unchecked_rays, unflatten
+from .accumulators import KNearestAccumulator, coordinate_scale
+from .casting import all_hits_of, count_hits
 from .._checks import check_int
-from .driver import DEFAULT_POOL_SIZE, check_query
+from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from .proximity import WithNormals, signed_distance_of, with_normals
-from .dispatch import dispatch
+from .dispatch import dispatch, is_traced, kept_while_alive
+from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, solid_cells
 
-__all__ = ["contains", "containment", "Containment", "CONTAINS_DIRECTIONS"]
+__all__ = ["contains", "containment", "Containment", "CONTAINS_DIRECTIONS", "TABLE_MIN_POINTS"]
 
 # Directions of the containment rays: fixed (reproducible), far from the axes, the
 # diagonals and each other, so a point's three rays rarely meet special geometry at
@@ -50,20 +53,19 @@ class Containment(NamedTuple):
     undecided: jax.Array
 
 
-def _containment(wrapped: WithNormals, points: jax.Array, max_hits: int, kernel: str,
-                 pool_size: int) -> Containment:
+def _ray_votes(wrapped: WithNormals, points: jax.Array, max_hits: int, kernel: str,
+               pool_size: int):
+    """``(inside, undecided)`` from the votes of each point's three full rays."""
     accel, normals = wrapped.accel, wrapped.normals
     dtype = jnp.result_type(points.dtype, accel.triangles.coords.dtype)
     points = jax.lax.stop_gradient(points).astype(dtype)
     n = points.shape[0]
     r = CONTAINS_DIRECTIONS.shape[0]
-    dirs = jnp.asarray(CONTAINS_DIRECTIONS / np.linalg.norm(CONTAINS_DIRECTIONS, axis=1,
-                                                            keepdims=True), dtype)
+    dirs = jnp.asarray(_unit_directions(), dtype)
     eps = float(np.finfo(dtype).eps)
     # Rounding in the kernels is relative to the mesh's and this point's coordinates
     # (a per-point scale: one far point must not widen every other point's tolerance).
-    own = jnp.max(jnp.abs(points), axis=1)
-    on_tol = NEAR_SURFACE_ULPS * eps * (coordinate_scale(accel, dtype) + own)
+    on_tol, own = _tolerance(accel, points)
     origins = jnp.tile(points, (r, 1))  # ray j of point i is row j * n + i
     directions = jnp.repeat(dirs, n, axis=0)
     # tmin < 0 so that a point on the surface sees that surface at |t| <= on_tol,
@@ -89,14 +91,255 @@ def _containment(wrapped: WithNormals, points: jax.Array, max_hits: int, kernel:
     near = sd < jnp.inf
     inside = jnp.where(near, sd <= 2 * eps * own, inside)
     undecided = undecided & ~near
-    return Containment(inside=inside, undecided=undecided)
+    return inside, undecided
 
 
-_containment_jit = jax.jit(_containment, static_argnames=("max_hits", "kernel", "pool_size"))
+_ray_votes_jit = jax.jit(_ray_votes, static_argnames=("max_hits", "kernel", "pool_size"))
+
+
+def _unit_directions() -> np.ndarray:
+    return CONTAINS_DIRECTIONS / np.linalg.norm(CONTAINS_DIRECTIONS, axis=1, keepdims=True)
+
+
+def _full_rays(wrapped, points, max_hits, kernel, pool_size):
+    """Three full rays per point (no table): inside a caller's ``jit``, for sharded
+    points, small batches, and the points the table leaves to them."""
+    return dispatch(_ray_votes_jit, wrapped, points, max_hits=max_hits, kernel=kernel,
+                    pool_size=pool_size)
+
+
+_CELLS: dict = {}
+
+
+def _solid_cells_of(accel: Any, kernel: str) -> SolidCells | None:
+    """The accelerator's :class:`SolidCells` for ``kernel``, built at the first call and
+    kept while the accelerator lives."""
+    def make():
+        coords = np.asarray(accel.triangles.coords)
+        coords = coords[np.asarray(accel.triangles.prim) >= 0]
+        dtype = coords.dtype
+
+        def cast(origins, directions, lengths):
+            rays = Rays(origins.astype(dtype), directions.astype(dtype), 0.0, lengths.astype(dtype))
+            return np.asarray(count_hits(accel, rays, SEGMENT_HITS, kernel))
+
+        return (solid_cells(coords, _unit_directions(), cast),)
+
+    return kept_while_alive(_CELLS, accel, ("solid cells", id(accel), kernel), make)[0]
+
+
+def _tolerance(accel, points):
+    """Per-point ``(on_tol, own)``: the near-surface tolerance and the point's largest
+    coordinate (rounding is relative to the mesh's and the point's coordinates)."""
+    eps = float(np.finfo(points.dtype).eps)
+    own = jnp.max(jnp.abs(points), axis=1)
+    return NEAR_SURFACE_ULPS * eps * (coordinate_scale(accel, points.dtype) + own), own
+
+
+def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, pool_size: int):
+    """``(crossings, full, on_surface)`` of rays ``origins + t directions`` for ``t`` up
+    to ``far`` (``batch = (origins, directions, far)``), counted as the containment rays
+    count them; ``full`` where the ray filled its ``slots``."""
+    origins, directions, far = batch
+    accel = wrapped.accel
+    on_tol, _ = _tolerance(accel, origins)
+    rays = unchecked_rays(origins, directions, tmin=-on_tol, tmax=far)
+    # Counts only: traversal's own t, no smooth re-evaluation of the hits.
+    table = ray_table(accel, rays)
+    acc = KNearestAccumulator(slots, accel.triangles, coordinate_scale(accel, table.dtype))
+    state = trace(accel, table, acc, kernel, pool_size)
+    t, hit = state["t"], state["row"] >= 0
+    tol = on_tol[:, None]
+    on_surface = jnp.any(hit & (jnp.abs(t) <= tol), axis=-1)
+    crossings = jnp.sum(hit & (t > tol), axis=-1)
+    return crossings, jnp.sum(hit, axis=-1) >= slots, on_surface
+
+
+_segment_crossings_jit = jax.jit(_segment_crossings, static_argnames=("slots", "kernel", "pool_size"))
+
+
+def _nearest_side(wrapped: WithNormals, points, pool_size: int):
+    """``(near, inside)``: the point is within the near-surface tolerance, and then the
+    side of its nearest feature (as :func:`contains` decides such points)."""
+    eps = float(np.finfo(points.dtype).eps)
+    on_tol, own = _tolerance(wrapped.accel, points)
+    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, on_tol, pool_size)
+    return sd < jnp.inf, sd <= 2 * eps * own
+
+
+_nearest_side_jit = jax.jit(_nearest_side, static_argnames=("pool_size",))
+
+
+def _first_known(cells: SolidCells, points: np.ndarray, j: int, known):
+    """``(far, flat, in_grid)``: the first step ``m h`` (``m = 1 .. MAX_STEPS``) from
+    each point along direction ``j`` that lands in a cell where ``known(flat)`` holds,
+    or beyond the grid; ``far = inf`` where none does. All steps at once."""
+    direction = _unit_directions()[j]
+    steps = np.arange(1, MAX_STEPS + 1) * cells.size
+    samples = points[:, None, :] + steps[None, :, None] * direction
+    flat, in_grid = cells.cell_of(samples.reshape(-1, 3))
+    flat, in_grid = flat.reshape(-1, MAX_STEPS), in_grid.reshape(-1, MAX_STEPS)
+    good = ~in_grid | known(flat)
+    first = np.argmax(good, axis=1)
+    pick = np.arange(points.shape[0])
+    found = good[pick, first]
+    far = np.where(found, steps[first], np.inf)
+    return far, np.where(found, flat[pick, first], 0), in_grid[pick, first] & found
+
+
+def _one_segment(cells: SolidCells, points: np.ndarray, limit: int, j: int):
+    """``(ok, far, base)``: for each point, the segment along direction ``j`` to
+    the first cell (``m = 1 .. MAX_STEPS`` cells on) whose counts in every direction
+    are known and below ``limit`` (or beyond the grid: all 0). Its crossings plus
+    ``base[:, k]`` are then the crossings of ray ``k``: for every direction at once,
+    where the segment crosses no shadow (``ok``; always for a mesh without boundary
+    edges). ``ok`` is False where no such cell is within reach."""
+    r = CONTAINS_DIRECTIONS.shape[0]
+    counts = cells.counts.reshape(r, -1)
+    far, flat, in_grid = _first_known(
+        cells, points, j, lambda f: np.all((counts[:, f] >= 0) & (counts[:, f] < limit), axis=0))
+    ok = np.isfinite(far)
+    base = np.where(in_grid[:, None], counts[:, flat].T, 0).astype(np.int64)
+    check = np.flatnonzero(ok)
+    if cells.shadowed is not None and check.size:  # samples every quarter cell along it
+        reach = far[check]
+        quarter = np.arange(int(round(4 * reach.max() / cells.size)) + 1) * cells.size / 4
+        t = np.minimum(quarter[None, :], reach[:, None])
+        samples = points[check][:, None, :] + t[:, :, None] * _unit_directions()[j]
+        sflat, sin = cells.cell_of(samples.reshape(-1, 3))
+        ok[check] = ~np.any((sin & cells.shadowed.reshape(-1)[sflat]).reshape(t.shape), axis=1)
+    return ok, far, base
+
+
+def _steps_to_known(cells: SolidCells, points: np.ndarray, j: int, limit: int):
+    """``(far, base)`` for ray ``j`` of each point: the first step ``m h`` (``m = 1 ..
+    MAX_STEPS``) along the direction that lands in a cell of known count below
+    ``limit``, or leaves the grid (count 0), and that count; ``far = inf`` and count 0
+    (a full ray) where none does."""
+    counts = cells.counts[j].reshape(-1)
+    far, flat, in_grid = _first_known(cells, points, j, lambda f: (counts[f] >= 0) & (counts[f] < limit))
+    return far, np.where(in_grid, counts[flat], 0).astype(np.int64)
+
+
+def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, kernel: str,
+               pool_size: int) -> Containment:
+    """Eager containment by the table (module :mod:`jaxcast.query.solid_cells`) of host
+    points ``values`` (in the compute dtype): each of a point's three votes is read
+    from its cell where the cell's count for that direction is known (and below
+    ``max_hits // 2``). A point missing votes casts one short segment to a cell known
+    in every direction, which gives all three where it crosses no shadow; else the
+    missing votes are cast one direction at a time (short segments to known cells,
+    full rays where none is near), only as many as the majority needs. Points whose
+    rays fill their slots take three full rays."""
+    n, r = values.shape[0], CONTAINS_DIRECTIONS.shape[0]
+    dirs = _unit_directions()
+    limit = max_hits // 2
+    inside = np.zeros(n, bool)
+    undecided = np.zeros(n, bool)
+    # Points beyond the grid are outside the mesh's box: outside. (A box test in the
+    # points' own precision first; the grid is two cells wider than the box.)
+    lo, hi = cells.origin, cells.origin + cells.shape * cells.size
+    rows = np.flatnonzero(np.all((values >= lo.astype(values.dtype)) & (values <= hi.astype(values.dtype)), axis=1))
+    host = values[rows].astype(np.float64)
+    flat, in_grid = cells.cell_of(host)
+    rows, host, flat = rows[in_grid], host[in_grid], flat[in_grid]
+    count = cells.counts.reshape(r, -1)[:, flat].astype(np.int64)
+    free = (count >= 0) & (count < limit)
+    odd = (count % 2 == 1)
+    votes_in = np.sum(free & odd, axis=0)
+    inside[rows] = 2 * votes_in > r  # every vote free: the majority; others below
+    missing = np.flatnonzero(~np.all(free, axis=0))
+    if missing.size == 0:
+        return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
+    # From here on only the points missing votes (``m`` of them).
+    rows, host, free = rows[missing], host[missing], free[:, missing]
+    votes_in = votes_in[missing]
+    votes_out = np.sum(free & ~odd[:, missing], axis=0)
+    m = missing.size
+    cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
+    on_surface = np.zeros(m, bool)
+    retry = np.zeros(m, bool)
+    slots = min(SEGMENT_HITS, max_hits)
+    dtype = values.dtype
+
+    def crossings_of(sel, direction, far):
+        got = dispatch(_segment_crossings_jit, wrapped,
+                       (values[rows[sel]], direction.astype(dtype), far.astype(dtype)),
+                       slots=slots, kernel=kernel, pool_size=pool_size)
+        crossings, full, hit_surface = (np.array(x) for x in got)
+        retry[sel] |= full
+        cast[sel] = True
+        on_surface[sel] |= hit_surface
+        return crossings, full
+
+    direction = np.zeros(m, np.int64)
+    far = np.full(m, np.inf)
+    base = np.zeros((m, r), np.int64)
+    ok = np.zeros(m, bool)
+    for j in range(r):  # the first direction whose segment crosses no shadow
+        todo = np.flatnonzero(~ok)
+        if todo.size == 0:
+            break
+        got_ok, got_far, got_base = _one_segment(cells, host[todo], limit, j)
+        hit = todo[got_ok]
+        direction[hit], far[hit], base[hit], ok[hit] = j, got_far[got_ok], got_base[got_ok], True
+    sel = np.flatnonzero(ok)
+    if sel.size:
+        crossings, full = crossings_of(sel, dirs[direction[sel]], far[sel])
+        total = crossings[:, None] + base[sel]
+        valid = ~full[:, None] & (total < limit)
+        votes_in[sel] = np.sum(valid & (total % 2 == 1), axis=1)
+        votes_out[sel] = np.sum(valid & (total % 2 == 0), axis=1)
+        retry[sel] |= ~np.all(valid, axis=1)
+        free[:, sel] = True
+    pending = np.flatnonzero((2 * np.maximum(votes_in, votes_out) <= r) & ~retry)
+    seg_far = np.full((r, pending.size), np.inf)
+    seg_base = np.zeros((r, pending.size), np.int64)
+    for k in range(r):
+        mine = np.flatnonzero(~free[k, pending])
+        seg_far[k, mine], seg_base[k, mine] = _steps_to_known(cells, host[pending[mine]], k, limit)
+    for _ in range(r):
+        # Short of a majority: cast one missing direction of each such point, a short
+        # segment before a full ray.
+        open_ = (2 * np.maximum(votes_in[pending], votes_out[pending]) <= r) & ~retry[pending]
+        open_ &= ~np.all(free[:, pending], axis=0)
+        if not open_.any():
+            break
+        at = np.flatnonzero(open_)
+        need = pending[at]
+        j = np.argmin(np.where(free[:, need], np.inf, np.nan_to_num(seg_far[:, at], posinf=1e300)), axis=0)
+        free[j, need] = True
+        crossings, full = crossings_of(need, dirs[j], seg_far[j, at])
+        crossings = crossings + seg_base[j, at]
+        full |= crossings >= limit
+        votes_in[need] += ~full & (crossings % 2 == 1)
+        votes_out[need] += ~full & (crossings % 2 == 0)
+        retry[need] |= full
+    decided = on_surface | (votes_in > votes_out)
+    near_sel = np.flatnonzero(cast & ~retry)
+    if near_sel.size:
+        near, side = (np.asarray(x) for x in dispatch(_nearest_side_jit, wrapped, values[rows[near_sel]],
+                                                      pool_size=pool_size))
+        decided[near_sel] = np.where(near, side, decided[near_sel])
+    inside[rows] = decided
+    full_rows = rows[retry]
+    if full_rows.size:
+        got = _full_rays(wrapped, jnp.asarray(values[full_rows]), max_hits, kernel, pool_size)
+        inside[full_rows], undecided[full_rows] = (np.asarray(x) for x in got)
+    return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
+
+
+def _one_device(points: Any) -> bool:
+    return not isinstance(points, jax.Array) or len(points.sharding.device_set) == 1
+
+
+# Batches at least this large use the table by default (``table=None``), so that small
+# batches (single points, tests) do not pay for building it.
+TABLE_MIN_POINTS = 1 << 14
 
 
 def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
-                pool_size: int = DEFAULT_POOL_SIZE) -> Containment:
+                pool_size: int = DEFAULT_POOL_SIZE, table: bool | None = None) -> Containment:
     """:func:`contains` with the points whose vote tied reported as ``undecided``.
 
     Arguments as in :func:`contains`. Returns :class:`Containment` with ``(N,)`` fields
@@ -104,17 +347,31 @@ def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "w
     """
     pool_size = check_query(accel, kernel, pool_size)
     max_hits = check_int("max_hits", max_hits)
+    if table is not None and not isinstance(table, (bool, np.bool_)):
+        raise ValueError(f"table must be None, True or False, got {table!r}")
     points, shape = flat_points("points", points)
-    if points.shape[0] == 0:
+    n = points.shape[0]
+    if n == 0:
         return Containment(jnp.zeros(shape, bool), jnp.zeros(shape, bool))
+    dtype = jnp.result_type(float_dtype(points), accel.triangles.coords.dtype)
+    wrapped = with_normals(accel)
+    use_table = (n >= TABLE_MIN_POINTS) if table is None else bool(table)
+    if (use_table and not is_traced(accel) and not isinstance(points, jax.core.Tracer)
+            and _one_device(points)):
+        # Concrete values even while a caller's jit traces (closed-over constants).
+        with jax.ensure_compile_time_eval():
+            cells = _solid_cells_of(accel, kernel)
+            if cells is not None:
+                return unflatten(_tabulated(wrapped, cells, np.asarray(points).astype(dtype, copy=False),
+                                            max_hits, kernel, pool_size), shape)
     if not isinstance(points, jax.core.Tracer):
-        points = jnp.asarray(points, jnp.result_type(float_dtype(points), accel.triangles.coords.dtype))
-    return unflatten(dispatch(_containment_jit, with_normals(accel), points, max_hits=max_hits,
-                              kernel=kernel, pool_size=pool_size), shape)
+        points = jnp.asarray(points, dtype)
+    inside, undecided = _full_rays(wrapped, points, max_hits, kernel, pool_size)
+    return unflatten(Containment(inside=inside, undecided=undecided), shape)
 
 
 def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "watertight",
-             pool_size: int = DEFAULT_POOL_SIZE) -> jax.Array:
+             pool_size: int = DEFAULT_POOL_SIZE, table: bool | None = None) -> jax.Array:
     """``(N,)`` bool: each of ``points`` ``(N, 3)`` lies inside the closed mesh (any
     batch shape: ``(...)`` for ``(..., 3)``).
 
@@ -138,9 +395,34 @@ def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "wate
     unspecified answers near their holes. :func:`containment` also reports which points
     were undecided.
 
+    The solid-cell table (:mod:`jaxcast.query.solid_cells`, ``docs/occupancy.md``):
+    on an eager call (concrete accelerator and points on one device) the three rays'
+    crossing counts are tabulated once per accelerator and kernel on a grid of cells
+    over the mesh's box (built at the first such call and kept while the accelerator
+    lives). A point in a cell whose counts are known takes its votes from the table
+    without a ray; a point beyond the grid (outside the mesh's box) is outside; points
+    in cells the surface (or, for an open mesh, a hole's shadow) touches cast short
+    segments to known cells, or the full rays, as above. The answers are those of the
+    rays (up to rounding, and except that for an open mesh a point outside the box is
+    outside whatever its rays meet through a hole).
+
+    Args:
+      accel: an accelerator (:class:`jaxcast.BVH`, ...).
+      points: ``(N, 3)``.
+      max_hits: slots per full ray (static); a ray with at least that many crossings
+        abstains. The table answers only from counts below ``max_hits // 2``.
+      kernel: ``"watertight"`` (default) or ``"moller"``.
+      pool_size: lanes traced at once (static).
+      table: ``None`` (default): use the table for batches of at least
+        :data:`TABLE_MIN_POINTS` points; ``True`` / ``False``: always / never. Inside
+        ``jit`` with traced points or a traced (refit) accelerator, and for points
+        sharded over several devices, there is no table: every point casts its three
+        full rays.
+
     ``points`` outside ``jit`` must be finite ``(N, 3)`` (``ValueError`` naming
-    ``points`` otherwise); inside ``jit`` a NaN point is outside. Not differentiable
-    (the answer is discrete).
+    ``points`` otherwise; ``table`` other than ``None``, ``True``, ``False`` raises a
+    ``ValueError`` naming it); inside ``jit`` a NaN point is outside. Not
+    differentiable (the answer is discrete).
     """
     return containment(accel, points, max_hits=max_hits, kernel=kernel,
-                       pool_size=pool_size).inside
+                       pool_size=pool_size, table=table).inside
