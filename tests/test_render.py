@@ -17,6 +17,7 @@ import pytest
 import trimesh
 
 import jaxcast as jc
+from jaxcast._shapes import batch_bucket
 from jaxcast.renderer.scene import DEFAULT_BACKGROUND
 
 SIZE = 24
@@ -152,6 +153,11 @@ def test_stats_count_rays_per_effect(base, top_light, cam):
     visible = int(np.isfinite(np.asarray(out.depth)).sum())
     assert out.stats.rays == dict(primary=SIZE * SIZE, shadow=visible, ao=4 * visible,
                                   reflection=0, boundary=0)
+    # Eager renders trace shadow and AO rays from the visible points only (compacted
+    # into a batch_bucket of them), not from every pixel.
+    assert visible < SIZE * SIZE
+    assert out.stats.slots["shadow"] == batch_bucket(visible) < SIZE * SIZE
+    assert out.stats.slots["ao"] == 4 * batch_bucket(visible)
     assert set(out.stats.seconds) == {"primary", "lights", "shadow", "ao"}
     assert all(s >= 0 for s in out.stats.seconds.values())
 
@@ -160,9 +166,8 @@ def test_mirror_rays_follow_mirror_pixels(mirrored, cam):
     out = jc.render(mirrored, cam)
     ground = _ground_mask(out)
     assert out.stats.rays["reflection"] == int(ground.sum())
-    # Compacted: a power-of-two batch, never more than the pixels.
-    slots = out.stats.slots["reflection"]
-    assert slots >= ground.sum() and slots <= SIZE * SIZE and slots & (slots - 1) == 0
+    # Compacted: a batch_bucket of the mirror pixels, never more than the pixels.
+    assert out.stats.slots["reflection"] == min(batch_bucket(ground.sum()), SIZE * SIZE)
     # One shadow ray per visible point, primary and reflected.
     _, hit = _points(out, cam)
     assert out.stats.rays["shadow"] > hit.sum()
@@ -335,10 +340,12 @@ def test_gradients_match_finite_differences():
 
 # --- whole-program jit of a mirror scene -------------------------------------------------------
 def test_jitted_mirror_render_matches_eager(mirrored, cam):
-    """Under jit the mirror batch is not compacted by count (capacity = every pixel);
-    the image and the counts are the same."""
-    eager = jc.render(mirrored, cam)
-    jitted = jax.jit(lambda s: jc.render(s, cam))(mirrored)
+    """Under jit no batch is compacted by count (the mirror batch has a slot per pixel,
+    shadow and AO rays one per pixel, empty where nothing is seen); the image and the
+    counts are those of the compacted eager render."""
+    scene = mirrored.replace(ambient_occlusion=4)
+    eager = jc.render(scene, cam)
+    jitted = jax.jit(lambda s: jc.render(s, cam))(scene)
     np.testing.assert_allclose(jitted.image, eager.image, atol=1e-5)
     assert {k: int(v) for k, v in jitted.stats.rays.items()} == eager.stats.rays
     assert int(jitted.stats.slots["reflection"]) == SIZE * SIZE

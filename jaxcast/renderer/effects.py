@@ -27,13 +27,22 @@ at the last bounce a mirror is shaded as if diffuse. Rays that hit nothing get
 ``scene.background``. The image is linear RGB, not clipped (clipping would cut
 gradients); :func:`jaxcast.renderer.shading.to_uint8` clips and encodes for PNG.
 
+**Compaction of shadow and AO rays.** An eager render (``render`` outside ``jit``)
+reads which pixels see something and traces shadow and AO rays from those points only,
+gathered into one batch (padded to :func:`jaxcast._shapes.batch_bucket` of their count,
+so frames with similar counts share compiled programs) and scattered back. Each batch
+goes to :func:`jaxcast.any_hit` as a concrete batch, which splits it over the cores
+(:mod:`jaxcast.query.dispatch`), as it does the primary and reflection rays. Under
+``jit`` every pixel has a slot (empty rays where nothing is seen); the image is the same
+to within rounding.
+
 **Compaction of mirror rays.** Reflection rays are gathered from the pixels whose
 material has ``mirror > 0`` into a batch of ``capacity`` rays, traced, and scattered
 back, so traversal work follows the number of mirror pixels. ``capacity`` is a static
 shape, which needs a host decision: when ``render`` runs eagerly (the count is
-concrete) it reads the count and rounds it up to a power of two (at least 64, at most
-the pixel count; no pass at all when the count is 0), so a few shapes are compiled
-once each. Under ``jax.jit``/``grad`` the count is a tracer: ``capacity`` is then
+concrete) it reads the count and rounds it up to :func:`jaxcast._shapes.batch_bucket`
+of it (at most the pixel count; no pass at all when the count is 0), so a few shapes
+are compiled once each. Under ``jax.jit``/``grad`` the count is a tracer: ``capacity`` is then
 ``mirror_capacity`` if given, else every pixel; unused slots hold empty rays that
 finish at the first traversal step. Pixels beyond a too small ``mirror_capacity``
 are shaded as diffuse. Scenes without mirror materials make no host decision at all:
@@ -79,11 +88,12 @@ import numpy as np
 from ..query import Hits, closest_hit, any_hit
 from ..query.hits import hit_faces
 from ..query.dispatch import is_traced
-from ..rays import Camera, Rays
+from ..rays import Camera, Rays, unchecked_rays
 from ..query.normals import interpolate_corners
 from ..query.spawn import spawn
 from .._checks import check_int
-from ..geometry import normalized
+from .._shapes import batch_bucket
+from ..geometry import face_normal, normalized, unit_normal
 from .boundary import (BoundarySamples, boundary_term, primary_samples, shadow_samples, side_rays,
                        terminator_samples)
 from .scene import Scene
@@ -91,7 +101,6 @@ from .scene import Scene
 __all__ = ["render", "render_rays", "RenderResult", "RenderStats", "EFFECTS"]
 
 EFFECTS = ("primary", "shadow", "ao", "reflection", "boundary")
-MIN_MIRROR_CAPACITY = 64
 # Shadow rays run toward the light up to t = 1 (direction = light - point); stop just
 # short so a light placed on a surface does not shadow itself.
 SHADOW_TMAX = 1 - 1e-4
@@ -109,8 +118,8 @@ class RenderStats(NamedTuple):
         (or padding slots) are not counted.
       slots: ray slots allocated per effect (known while tracing; like every output, int32
         arrays when returned from ``jit``): above ``rays`` where batches keep a fixed
-        shape (points that see nothing, compaction padding), which costs about one
-        traversal step per empty slot.
+        shape (under ``jit``, points that see nothing; compaction padding), which costs
+        about one traversal step per empty slot.
       seconds: wall time per effect (``primary, lights, shadow, ao, reflection``), only
         with ``render(..., profile=True)`` outside ``jit``; else empty.
     """
@@ -238,15 +247,60 @@ def _irradiance(scene: Scene, surface: Surface) -> jax.Array:
     return jnp.stack(out)
 
 
+def _visible_rows(hit: jax.Array) -> jax.Array | None:
+    """The rows a secondary pass traces from: for a concrete ``hit`` mask (an eager
+    render) ``(C,)`` int32, the rows that hit, padded with ``K`` (no row) up to
+    :func:`jaxcast._shapes.batch_bucket` of their count, so frames with similar counts
+    share compiled programs; an empty array when none hit. For a traced mask ``None``:
+    every row (fixed shapes)."""
+    known = _concrete(hit)
+    if known is None:
+        return None
+    rows = np.flatnonzero(known)
+    if rows.size == 0:
+        return jnp.zeros((0,), jnp.int32)
+    index = np.full(batch_bucket(rows.size), known.shape[0], np.int32)
+    index[:rows.size] = rows
+    return jnp.asarray(index)
+
+
+def _select(rays: Rays, hits: Hits, surface: Surface, index: jax.Array | None):
+    """``rays, hits, surface`` at rows ``index`` (``(C,)``; ``>= K`` marks an unused
+    slot, made a miss); all rows for ``index=None``."""
+    if index is None:
+        return rays, hits, surface
+    k = surface.hit.shape[0]
+    valid = index < k
+    take = lambda x: x[jnp.minimum(index, k - 1)]  # noqa: E731
+    rays, hits, surface = (jax.tree_util.tree_map(take, x) for x in (rays, hits, surface))
+    return (rays, hits._replace(prim=jnp.where(valid, hits.prim, -1)),
+            surface._replace(hit=surface.hit & valid))
+
+
+def _scattered(index: jax.Array | None, values: jax.Array, k: int, fill) -> jax.Array:
+    """``(K, ...)``: ``values`` of rows ``index`` put back in place, ``fill`` elsewhere;
+    ``values`` itself for ``index=None``."""
+    if index is None:
+        return values
+    return jnp.full((k,) + values.shape[1:], fill, values.dtype).at[index].set(values, mode="drop")
+
+
 @functools.partial(jax.jit, static_argnames=("light_index",))
-def _shadow(scene: Scene, rays: Rays, hits: Hits, surface: Surface, light_index: int) -> jax.Array:
-    """``(K,)`` bool: nothing lies between each point and light ``light_index``."""
+def _shadow_rays(scene: Scene, rays: Rays, hits: Hits, surface: Surface, index: jax.Array | None,
+                 light_index: int) -> Rays:
+    """Rays from the points ``index`` toward light ``light_index`` (direction ``light -
+    point``, so ``t = 1`` is the light); empty rays where there is no point."""
+    rays, hits, surface = _select(rays, hits, surface, index)
     light = scene.lights[light_index]
-    # Toward the light, unnormalized: t = 1 is the light. Misses come back empty rays.
     to_light = jax.lax.stop_gradient(light.position.astype(surface.point.dtype) - surface.point)
-    shadow_rays = spawn(rays, hits, jnp.where(surface.hit[:, None], to_light, 1), scene.bvh,
-                        tmax=SHADOW_TMAX)
-    return ~any_hit(scene.bvh, shadow_rays, scene.kernel)
+    return spawn(rays, hits, jnp.where(surface.hit[:, None], to_light, 1), scene.bvh,
+                 tmax=SHADOW_TMAX)
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def _unblocked(index: jax.Array | None, blocked: jax.Array, k: int) -> jax.Array:
+    """``(K,)`` bool: no hit on the shadow ray of each point (True where none was traced)."""
+    return _scattered(index, ~blocked, k, True)
 
 
 def _frames(n: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -257,27 +311,67 @@ def _frames(n: jax.Array) -> tuple[jax.Array, jax.Array]:
     return t, jnp.cross(n, t)
 
 
+def _ao_pattern(seed: int, k: int, samples: int, dtype: Any) -> jax.Array:
+    """``(K, samples, 2)`` uniform numbers of the AO directions: a fixed pattern per
+    scene (``ao_seed``) and pixel, so renders are reproducible, finite differences see
+    the same samples, and compaction does not change them."""
+    return jax.random.uniform(jax.random.PRNGKey(seed), (k, samples, 2), dtype)
+
+
+# Eager renders read the pattern from here: made in a program of its own, not fused
+# into the gather of the visible points' rows (which made XLA draw it again per row).
+_stored_ao_pattern = functools.lru_cache(maxsize=2)(
+    jax.jit(_ao_pattern, static_argnums=(0, 1, 2, 3)))
+
+
+def _ao_rays(scene: Scene, rays: Rays, hits: Hits, surface: Surface,
+             index: jax.Array | None) -> Rays:
+    """``scene.ambient_occlusion`` cosine-distributed rays about the normal of each point
+    ``index`` (point-major), up to ``scene.ao_distance``; empty where there is no point."""
+    k, dtype = surface.point.shape[0], surface.point.dtype
+    args = (scene.ao_seed, k, scene.ambient_occlusion, np.dtype(dtype))
+    xi = _ao_pattern(*args) if index is None else _stored_ao_pattern(*args)
+    return _ao_rays_of(scene, rays, hits, surface, index, xi)
+
+
 @jax.jit
-def _ambient_occlusion(scene: Scene, rays: Rays, hits: Hits, surface: Surface) -> jax.Array:
-    """``(K,)`` fraction of cosine-distributed AO rays that escape within ``ao_distance``."""
+def _ao_rays_of(scene: Scene, rays: Rays, hits: Hits, surface: Surface,
+                index: jax.Array | None, xi: jax.Array) -> Rays:
     samples = scene.ambient_occlusion
-    k = surface.point.shape[0]
+    if index is not None:
+        xi = xi[jnp.minimum(index, xi.shape[0] - 1)]
+    rays, hits, surface = _select(rays, hits, surface, index)
+    c = surface.point.shape[0]
     n = jax.lax.stop_gradient(jnp.where(surface.hit[:, None], surface.normal,
                                         jnp.asarray([0, 0, 1.0], surface.normal.dtype)))
     tangent, bitangent = _frames(n)
-    # A fixed pattern per scene (ao_seed): renders are reproducible and finite
-    # differences see the same samples.
-    xi = jax.random.uniform(jax.random.PRNGKey(scene.ao_seed), (k, samples, 2), n.dtype)
     r, phi = jnp.sqrt(xi[..., 0]), 2 * jnp.pi * xi[..., 1]
     z = jnp.sqrt(jnp.maximum(1 - xi[..., 0], 0))
     local = (r * jnp.cos(phi), r * jnp.sin(phi), z)
     dirs = (local[0][..., None] * tangent[:, None] + local[1][..., None] * bitangent[:, None]
-            + local[2][..., None] * n[:, None]).reshape(k * samples, 3)
+            + local[2][..., None] * n[:, None])  # (C, samples, 3)
+    # spawn moves an origin off the surface to the side of the geometric normal its
+    # direction points to, and depends on the direction only through that side: spawn
+    # each point twice, once per side, and give each sample the origin of its side.
+    dtype = jnp.result_type(rays.origins.dtype, scene.bvh.triangles.coords.dtype)
+    tri = jax.lax.stop_gradient(hit_faces(scene.bvh, hits).astype(dtype))
+    geometric, _ = unit_normal(face_normal(tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]))
+    front, back = (spawn(rays, hits, jnp.where(surface.hit[:, None], side, 1), scene.bvh,
+                         tmax=scene.ao_distance) for side in (geometric, -geometric))
+    below = jnp.sum(geometric[:, None] * dirs.astype(dtype), axis=-1) < 0  # (C, samples)
+    origins = jnp.where(below[..., None], back.origins[:, None], front.origins[:, None])
     rep = lambda x: jnp.repeat(x, samples, axis=0)  # noqa: E731
-    ao_rays = spawn(jax.tree_util.tree_map(rep, rays), jax.tree_util.tree_map(rep, hits), dirs,
-                    scene.bvh, tmax=scene.ao_distance)
-    blocked = any_hit(scene.bvh, ao_rays, scene.kernel).reshape(k, samples)
-    return 1 - jnp.mean(blocked.astype(n.dtype), axis=-1)
+    return unchecked_rays(origins.reshape(c * samples, 3),
+                          jnp.where(rep(surface.hit)[:, None], dirs.reshape(c * samples, 3), 1),
+                          rep(front.tmin), rep(front.tmax))
+
+
+@functools.partial(jax.jit, static_argnames=("k", "dtype"))
+def _escaped(index: jax.Array | None, blocked: jax.Array, k: int, dtype: Any) -> jax.Array:
+    """``(K,)`` fraction of each point's AO rays that escape (1 where none was traced)."""
+    c = index.shape[0] if index is not None else k
+    blocked = blocked.reshape(c, -1)
+    return _scattered(index, 1 - jnp.mean(blocked.astype(dtype), axis=-1), k, 1)
 
 
 @jax.jit
@@ -298,21 +392,27 @@ def _diffuse(scene: Scene, surface: Surface, irradiance: jax.Array | None,
 
 
 @jax.jit
-def _reflect(scene: Scene, rays: Rays, hits: Hits, surface: Surface, index: jax.Array):
-    """Reflection rays of the points ``index`` (``(C,)``; ``>= K`` marks an unused slot)
-    and their closest hits."""
-    k = surface.point.shape[0]
-    valid = index < k
-    safe = jnp.minimum(index, k - 1)
-    take = lambda x: x[safe]  # noqa: E731
-    sub_rays = jax.tree_util.tree_map(take, rays)
-    sub_hits = jax.tree_util.tree_map(take, hits)
-    sub_hits = sub_hits._replace(prim=jnp.where(valid, sub_hits.prim, -1))  # unused: empty ray
-    d, n = surface.direction[safe], surface.normal[safe]
+def _reflection_rays(scene: Scene, rays: Rays, hits: Hits, surface: Surface,
+                     index: jax.Array) -> Rays:
+    """Mirror-reflected rays of the points ``index`` (``(C,)``; ``>= K`` marks an unused
+    slot: an empty ray)."""
+    rays, hits, surface = _select(rays, hits, surface, index)
+    d, n = surface.direction, surface.normal
     reflected = d - 2 * jnp.sum(d * n, axis=-1, keepdims=True) * n
-    reflected = jnp.where(valid[:, None], reflected, 1)
-    new_rays = spawn(sub_rays, sub_hits, reflected, scene.bvh)
-    return new_rays, closest_hit(scene.bvh, new_rays, scene.kernel)
+    reflected = jnp.where(surface.hit[:, None], reflected, 1)
+    return spawn(rays, hits, reflected, scene.bvh)
+
+
+@jax.jit
+def _mirrored(color: jax.Array, surface: Surface, index: jax.Array,
+              reflected: jax.Array) -> jax.Array:
+    """``(K, 3)``: ``color`` blended with the colours ``reflected`` of the reflection
+    rays of points ``index`` by their mirror weight (pixels without one keep ``color``)."""
+    k = color.shape[0]
+    gathered = jnp.zeros_like(color).at[index].set(reflected, mode="drop")
+    traced = jnp.zeros((k,), bool).at[index].set(True, mode="drop")
+    m = jnp.where(traced, surface.mirror, 0)[:, None]
+    return (1 - m) * color + m * gathered
 
 
 def _mirror_capacity(mask: jax.Array, mirror_capacity: int | None) -> int | None:
@@ -324,39 +424,54 @@ def _mirror_capacity(mask: jax.Array, mirror_capacity: int | None) -> int | None
     count = int(known.sum())
     if count == 0:
         return None
-    size = max(MIN_MIRROR_CAPACITY, 1 << (count - 1).bit_length())
-    return min(size, k)
+    return min(batch_bucket(count), k)
 
 
 def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: bool,
            rec: _Recorder, mirror_capacity: int | None):
-    """``(K, 3)`` colour of rays with closest ``hits``, and their :class:`Surface`."""
+    """``(K, 3)`` colour of rays with closest ``hits``, and their :class:`Surface`.
+
+    Shadow and AO rays leave only from visible points: an eager render gathers those
+    into a batch (:func:`_visible_rows`) that the queries split over the cores
+    (:func:`jaxcast.query.dispatch.dispatch`) and scatters the answers back; under
+    ``jit`` every point has its slot (rays of points that see nothing are empty).
+    """
     out: list = []
     with rec.timed("primary" if primary else "reflection", out):
         surface = _surface(scene, rays, hits)
         out.append(surface)
     k = surface.hit.shape[0]
     visible_points = jnp.sum(surface.hit, dtype=jnp.int32)
+    shadowing = [i for i, light in enumerate(scene.lights) if light.shadows]
+    ao_samples = scene.ambient_occlusion if primary else None
+    index = _visible_rows(surface.hit) if shadowing or ao_samples else None
+    traced = k if index is None else int(index.shape[0])  # slots per point's ray
 
     irradiance = visible = ao = None
     if scene.lights:
         with rec.timed("lights", out):
             irradiance = _irradiance(scene, surface)
             out.append(irradiance)
-        shadowing = [i for i, light in enumerate(scene.lights) if light.shadows]
         if shadowing:
             with rec.timed("shadow", out):
                 rows = [jnp.ones((k,), bool)] * len(scene.lights)
                 for i in shadowing:
-                    rows[i] = _shadow(scene, rays, hits, surface, light_index=i)
-                    rec.count("shadow", visible_points, k)
+                    if traced:
+                        blocked = any_hit(scene.bvh, _shadow_rays(scene, rays, hits, surface, index,
+                                                                  light_index=i), scene.kernel)
+                        rows[i] = _unblocked(index, blocked, k)
+                    rec.count("shadow", visible_points, traced)
                 visible = jnp.stack(rows)
                 out.append(visible)
-    if primary and scene.ambient_occlusion:
+    if ao_samples:
         with rec.timed("ao", out):
-            ao = _ambient_occlusion(scene, rays, hits, surface)
+            ao = jnp.ones((k,), surface.point.dtype)
+            if traced:
+                blocked = any_hit(scene.bvh, _ao_rays(scene, rays, hits, surface, index),
+                                  scene.kernel)
+                ao = _escaped(index, blocked, k, surface.point.dtype)
             out.append(ao)
-        rec.count("ao", visible_points * scene.ambient_occlusion, k * scene.ambient_occlusion)
+        rec.count("ao", visible_points * ao_samples, traced * ao_samples)
     with rec.timed("lights" if scene.lights else "primary", out):
         color = _diffuse(scene, surface, irradiance, visible, ao)
         out.append(color)
@@ -368,15 +483,13 @@ def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: boo
             refl_out: list = []
             with rec.timed("reflection", refl_out):
                 index = jnp.nonzero(mask, size=capacity, fill_value=k)[0]
-                new_rays, new_hits = _reflect(scene, rays, hits, surface, index)
+                new_rays = _reflection_rays(scene, rays, hits, surface, index)
+                new_hits = closest_hit(scene.bvh, new_rays, scene.kernel)
                 refl_out.append(new_hits)
             rec.count("reflection", jnp.sum(index < k, dtype=jnp.int32), capacity)
             reflected, _ = _shade(scene, new_rays, new_hits, bounces_left - 1, False, rec,
                                   mirror_capacity)
-            gathered = jnp.zeros_like(color).at[index].set(reflected, mode="drop")
-            traced = jnp.zeros((k,), bool).at[index].set(True, mode="drop")
-            m = jnp.where(traced, surface.mirror, 0)[:, None]
-            color = (1 - m) * color + m * gathered
+            color = _mirrored(color, surface, index, reflected)
     return color, surface
 
 
