@@ -162,6 +162,18 @@ def test_stats_count_rays_per_effect(base, top_light, cam):
     assert all(s >= 0 for s in out.stats.seconds.values())
 
 
+def test_rows_dealt_over_threads_give_the_same_image(mirrored, cam, monkeypatch):
+    """Eager secondary batches deal their points over the query threads (hand j gets
+    every T-th point); the order changes nothing in the image or the counts."""
+    scene = mirrored.replace(ambient_occlusion=4)
+    monkeypatch.setenv("JAXCAST_NUM_THREADS", "1")
+    one = jc.render(scene, cam)
+    monkeypatch.setenv("JAXCAST_NUM_THREADS", "3")
+    dealt = jc.render(scene, cam)
+    np.testing.assert_allclose(dealt.image, one.image, atol=1e-6)
+    assert dealt.stats.rays == one.stats.rays and dealt.stats.slots == one.stats.slots
+
+
 def test_mirror_rays_follow_mirror_pixels(mirrored, cam):
     out = jc.render(mirrored, cam)
     ground = _ground_mask(out)

@@ -87,7 +87,7 @@ import numpy as np
 
 from ..query import Hits, closest_hit, any_hit
 from ..query.hits import hit_faces
-from ..query.dispatch import is_traced
+from ..query.dispatch import is_traced, num_threads
 from ..rays import Camera, Rays, unchecked_rays
 from ..query.normals import interpolate_corners
 from ..query.spawn import spawn
@@ -247,21 +247,35 @@ def _irradiance(scene: Scene, surface: Surface) -> jax.Array:
     return jnp.stack(out)
 
 
+def _rows_where(known: np.ndarray, size: int | None = None) -> jax.Array:
+    """``(C,)`` int32 rows where the concrete mask ``known`` ``(K,)`` holds, padded with
+    ``K`` (no row) up to ``size`` (default :func:`jaxcast._shapes.batch_bucket` of their
+    count, so frames with similar counts share compiled programs).
+
+    The rows are dealt round-robin over :func:`jaxcast.query.dispatch.num_threads`
+    (row ``j`` to hand ``j % T``, hands one after the other): the queries split an eager
+    batch into that many contiguous slices, one per core, and each slice then holds
+    points from the whole image rather than, say, its top half, which costs less or
+    more to trace than the bottom."""
+    rows = np.flatnonzero(known)
+    hands = num_threads()
+    if hands > 1:
+        rows = np.concatenate([rows[j::hands] for j in range(hands)])
+    index = np.full(batch_bucket(rows.size) if size is None else size, known.shape[0], np.int32)
+    index[:rows.size] = rows
+    return jnp.asarray(index)
+
+
 def _visible_rows(hit: jax.Array) -> jax.Array | None:
     """The rows a secondary pass traces from: for a concrete ``hit`` mask (an eager
-    render) ``(C,)`` int32, the rows that hit, padded with ``K`` (no row) up to
-    :func:`jaxcast._shapes.batch_bucket` of their count, so frames with similar counts
-    share compiled programs; an empty array when none hit. For a traced mask ``None``:
-    every row (fixed shapes)."""
+    render) the rows that hit (:func:`_rows_where`; an empty array when none does); for
+    a traced mask ``None``: every row (fixed shapes)."""
     known = _concrete(hit)
     if known is None:
         return None
-    rows = np.flatnonzero(known)
-    if rows.size == 0:
+    if not known.any():
         return jnp.zeros((0,), jnp.int32)
-    index = np.full(batch_bucket(rows.size), known.shape[0], np.int32)
-    index[:rows.size] = rows
-    return jnp.asarray(index)
+    return _rows_where(known)
 
 
 def _select(rays: Rays, hits: Hits, surface: Surface, index: jax.Array | None):
@@ -482,7 +496,9 @@ def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: boo
         if capacity is not None:
             refl_out: list = []
             with rec.timed("reflection", refl_out):
-                index = jnp.nonzero(mask, size=capacity, fill_value=k)[0]
+                known = _concrete(mask)
+                index = (jnp.nonzero(mask, size=capacity, fill_value=k)[0] if known is None
+                         else _rows_where(known, capacity))
                 new_rays = _reflection_rays(scene, rays, hits, surface, index)
                 new_hits = closest_hit(scene.bvh, new_rays, scene.kernel)
                 refl_out.append(new_hits)
