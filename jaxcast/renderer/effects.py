@@ -332,8 +332,8 @@ def _ao_pattern(seed: int, k: int, samples: int, dtype: Any) -> jax.Array:
     return jax.random.uniform(jax.random.PRNGKey(seed), (k, samples, 2), dtype)
 
 
-# Eager renders read the pattern from here: made in a program of its own, not fused
-# into the gather of the visible points' rows (which made XLA draw it again per row).
+# Eager renders draw the pattern once per (seed, pixels, samples, dtype), in a program of
+# its own: fused into the gather of the visible points' rows, XLA drew it again per row.
 _stored_ao_pattern = functools.lru_cache(maxsize=2)(
     jax.jit(_ao_pattern, static_argnums=(0, 1, 2, 3)))
 
@@ -351,6 +351,7 @@ def _ao_rays(scene: Scene, rays: Rays, hits: Hits, surface: Surface,
 @jax.jit
 def _ao_rays_of(scene: Scene, rays: Rays, hits: Hits, surface: Surface,
                 index: jax.Array | None, xi: jax.Array) -> Rays:
+    """:func:`_ao_rays` with the pattern ``xi`` ``(K, samples, 2)`` given."""
     samples = scene.ambient_occlusion
     if index is not None:
         xi = xi[jnp.minimum(index, xi.shape[0] - 1)]
@@ -369,7 +370,11 @@ def _ao_rays_of(scene: Scene, rays: Rays, hits: Hits, surface: Surface,
     # each point twice, once per side, and give each sample the origin of its side.
     dtype = jnp.result_type(rays.origins.dtype, scene.bvh.triangles.coords.dtype)
     tri = jax.lax.stop_gradient(hit_faces(scene.bvh, hits).astype(dtype))
-    geometric, _ = unit_normal(face_normal(tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]))
+    geometric, degenerate = unit_normal(face_normal(tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]))
+    d_in = jax.lax.stop_gradient(rays.directions.astype(dtype))
+    # spawn's own stand-in where a triangle has no normal: back against the incoming ray.
+    geometric = jnp.where(degenerate[:, None],
+                          -d_in / jnp.linalg.norm(d_in, axis=-1, keepdims=True), geometric)
     front, back = (spawn(rays, hits, jnp.where(surface.hit[:, None], side, 1), scene.bvh,
                          tmax=scene.ao_distance) for side in (geometric, -geometric))
     below = jnp.sum(geometric[:, None] * dirs.astype(dtype), axis=-1) < 0  # (C, samples)
