@@ -62,6 +62,7 @@ nav:
       - LiDAR: lidar.md
       - Point queries: point-queries.md
       - Rendering and visibility gradients: rendering.md
+      - What a render costs: render-cost.md
       - For trimesh users: trimesh.md
       - For Open3D users: open3d.md
       # Pages other branches add; each goes in the nav with its file:
