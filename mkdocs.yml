@@ -29,10 +29,8 @@ plugins:
             extensions:
               - docs/.griffe_roles.py:SphinxRolesToCode
             docstring_style: google
-            # Docstrings list several parameters on one line ("tmin, tmax: ...") and
-            # give types in the signature's annotations or the prose.
+            # Docstrings give types in the signature's annotations or the prose.
             docstring_options:
-              warn_unknown_params: false
               warn_missing_types: false
             show_root_heading: true
             show_root_full_path: false

@@ -294,7 +294,8 @@ class RaycastingScene:
 
         Args:
           rays: ``(..., 6)`` as in :meth:`cast_rays`.
-          tnear, tfar: the interval searched, in units of the direction's length.
+          tnear: where the interval searched starts, in units of the direction's length.
+          tfar: where it ends, in the same units.
         """
         r, shape, kind = self._rays(rays)
         tnear, tfar = _limit("tnear", tnear), _limit("tfar", tfar)

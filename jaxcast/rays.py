@@ -423,7 +423,8 @@ class Camera:
           extrinsic: ``(4, 4)`` world-to-camera rigid transform ``[[R, t], [0, 0, 0,
             1]]``; camera axes x right, y down, z forward (OpenCV / Open3D). The camera
             sits at ``-R^T t``.
-          width, height: image size in pixels.
+          width: image width in pixels.
+          height: image height in pixels.
 
         Differentiable with respect to ``K`` and ``extrinsic`` (both may be traced).
         Concrete input is validated (``ValueError`` naming the argument): ``K`` not
@@ -521,9 +522,10 @@ def unchecked_rays(origins: jax.Array, directions: jax.Array, tmin: Any = 0.0,
     Args:
       origins: ``(N, 3)`` (or ``(..., 3)``) float array; its dtype is the rays' dtype.
       directions: the same shape, cast to that dtype.
-      tmin, tmax: scalars or ``(N,)`` (the batch shape), broadcast. ``tmin`` may be negative here (a
+      tmin: scalar or ``(N,)`` (the batch shape), broadcast. It may be negative here (a
         query that must see surfaces through its origin); ``tmin > tmax`` (see
         :data:`EMPTY_TMIN`) is a ray that misses.
+      tmax: scalar or ``(N,)`` (the batch shape), broadcast.
 
     What bad values give is documented in :class:`Rays` (a NaN or zero ray misses).
     """

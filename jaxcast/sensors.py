@@ -114,7 +114,8 @@ class Lidar:
           azimuth_count: azimuth steps per revolution, >= 1: azimuth ``k`` is ``360 k /
             azimuth_count`` degrees about z, starting at x, counterclockwise seen from
             above (towards y).
-          max_range, min_range: the range window (``0 <= min_range <= max_range``).
+          max_range: the far end of the range window (``0 <= min_range <= max_range``).
+          min_range: its near end.
           rotation: ``(3, 3)`` sensor-to-world rotation; identity by default.
 
         ``lidar.rays()`` then has ``B * azimuth_count`` rays. ``ValueError`` naming the

@@ -221,7 +221,8 @@ class RayMeshIntersector:
         """Faces hit by each ray, optionally every hit along it.
 
         Args:
-          ray_origins, ray_directions: ``(n, 3)`` float (any non-zero length).
+          ray_origins: ``(n, 3)`` float.
+          ray_directions: ``(n, 3)`` float (any non-zero length).
           multiple_hits: every crossing along each ray (up to ``max_hits``), or only the
             nearest.
           max_hits: most hits per ray.
