@@ -22,6 +22,7 @@ from .query.spawn import spawn
 from .renderer import Material, PointLight, Scene, render
 from . import data
 from .compilation import enable_compilation_cache
+from .query.dispatch import show_progress
 
 __version__ = "0.1.0"
 
@@ -29,4 +30,4 @@ __all__ = ["Mesh", "load", "Rays", "unchecked_rays", "Camera", "BVH", "BruteForc
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
            "PointLight", "render", "hit_normals", "shading_normals", "Lidar", "LidarScan", "scan",
            "range_image", "point_cloud", "intensity", "ClosestPoint", "closest_point", "distance",
-           "signed_distance", "data", "enable_compilation_cache", "__version__"]
+           "signed_distance", "data", "enable_compilation_cache", "show_progress", "__version__"]

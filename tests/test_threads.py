@@ -74,3 +74,23 @@ def test_gradient_through_refit_runs_on_the_calling_thread(fandisk_bvh, fandisk,
     split = np.asarray(jax.grad(loss)(v0))
     assert np.any(one != 0)
     np.testing.assert_array_equal(one, split)
+
+
+@pytest.mark.xla_numerics
+def test_progress_pieces_give_the_answers_of_one_call(fandisk_bvh, fandisk, capsys):
+    """Under ``jc.show_progress`` a batch runs in pieces of the given rows (the suite's
+    shared batch size here, the last piece padded into the same program) with a bar on
+    stderr, and answers as one call does."""
+    lo, hi = fandisk.bounds()
+    o, d = random_rays(np.random.default_rng(8), lo, hi, ROWS)
+    rays = jc.Rays(o, d)
+    one = jc.closest_hit(fandisk_bvh, rays)
+    with jc.show_progress(rows=1024):
+        pieces = jc.closest_hit(fandisk_bvh, rays)
+    assert "jaxcast" in capsys.readouterr().err
+    tol = ULPS * np.finfo(np.float32).eps * float(np.abs(np.asarray(fandisk.vertices)).max())
+    np.testing.assert_array_equal(np.asarray(one.prim), np.asarray(pieces.prim))
+    np.testing.assert_allclose(np.asarray(one.t), np.asarray(pieces.t), rtol=0, atol=tol)
+    with pytest.raises(ValueError, match="rows"):
+        with jc.show_progress(rows=0):
+            pass

@@ -17,20 +17,23 @@ devices first, so each device gets its share of the busy part of an image.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import os
 import weakref
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any
+from typing import Any, Iterator
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import check_int
 from .._shapes import batch_bucket, pad_rows_with_last
 from ..accel.base import Accelerator
 
-__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads",
+__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads", "show_progress",
            "MIN_ROWS_PER_THREAD"]
 
 # Fewest rows a thread is given: a slice should fill the lane pool many times over.
@@ -127,16 +130,10 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
         count = jax.tree_util.tree_leaves(batch)[0].shape[0]
         if is_traced(batch):
             return impl(accel, batch, **static)
-        # An accelerator traced by a caller's transformation (grad through refit) must
-        # stay on the thread that traces it.
-        threads = 1 if is_traced(accel) else min(num_threads(), count // MIN_ROWS_PER_THREAD)
-        if threads > 1:
-            return _threaded(impl, accel, batch, pad, threads, static)
-        size = batch_bucket(count)
-        if size == count:
-            return impl(accel, batch, **static)
-        out = impl(accel, pad(batch, size), **static)
-        return jax.tree_util.tree_map(lambda x: x[:count], out)
+        piece = _PROGRESS_ROWS.get()
+        if piece is not None and count > piece:
+            return _in_pieces(impl, accel, batch, pad, piece, static)
+        return _on_one_device(impl, accel, batch, pad, static)
     mesh, axis = split
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
     if not isinstance(mesh, jax.sharding.AbstractMesh):
@@ -148,6 +145,65 @@ def dispatch(impl, accel: Any, batch: Any, *, pad=_edge_padded, **static) -> Any
     if isinstance(mesh, jax.sharding.AbstractMesh):  # traced batch: shard_map replicates
         return fn(accel, batch)
     return fn(_replicated(original, accel, mesh), batch)
+
+
+def _on_one_device(impl, accel: Any, batch: Any, pad, static: dict) -> Any:
+    """A concrete batch on one device: split over threads when it is large, else padded
+    to its size bucket."""
+    count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    # An accelerator traced by a caller's transformation (grad through refit) must
+    # stay on the thread that traces it.
+    threads = 1 if is_traced(accel) else min(num_threads(), count // MIN_ROWS_PER_THREAD)
+    if threads > 1:
+        return _threaded(impl, accel, batch, pad, threads, static)
+    size = batch_bucket(count)
+    if size == count:
+        return impl(accel, batch, **static)
+    out = impl(accel, pad(batch, size), **static)
+    return jax.tree_util.tree_map(lambda x: x[:count], out)
+
+
+# Rows per piece while :func:`show_progress` is in effect (None: no progress shown).
+_PROGRESS_ROWS: contextvars.ContextVar = contextvars.ContextVar("jaxcast_progress_rows", default=None)
+
+
+@contextlib.contextmanager
+def show_progress(rows: int = 1 << 20) -> Iterator[None]:
+    """``with jc.show_progress(): ...``: eager queries of more than ``rows`` rays or
+    points show a progress bar (tqdm, on stderr) while they run.
+
+    Such a batch runs in pieces of ``rows`` (each split over the cores as usual, all
+    pieces sharing one compiled program) instead of at once, so the bar advances per
+    piece; answers are those of one call (the same triangles and decisions; values to
+    within the rounding of another batch size). Batches inside a caller's ``jit``, sharded
+    batches and builds show nothing. ``rows``: at least 1 (``ValueError`` otherwise).
+    """
+    token = _PROGRESS_ROWS.set(check_int("rows", rows))
+    try:
+        yield
+    finally:
+        _PROGRESS_ROWS.reset(token)
+
+
+def _in_pieces(impl, accel: Any, batch: Any, pad, piece: int, static: dict) -> Any:
+    """``impl`` over consecutive pieces of ``piece`` rows of a concrete batch, with a
+    progress bar; results joined in row order."""
+    from tqdm import tqdm
+
+    count = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    outs = []
+    with tqdm(total=count, unit="row", unit_scale=True, desc="jaxcast", leave=False) as bar:
+        for start in range(0, count, piece):
+            part = jax.tree_util.tree_map(lambda x: x[start:start + piece], batch)
+            rows = jax.tree_util.tree_leaves(part)[0].shape[0]
+            if rows < piece:  # the last piece runs in the others' program
+                out = _on_one_device(impl, accel, pad(part, piece), pad, static)
+                out = jax.tree_util.tree_map(lambda x: x[:rows], out)
+            else:
+                out = _on_one_device(impl, accel, part, pad, static)
+            outs.append(jax.block_until_ready(out))
+            bar.update(rows)
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs)
 
 
 def num_threads() -> int:
