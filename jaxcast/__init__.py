@@ -10,6 +10,7 @@ programs (``jit``, ``vmap``, ``grad``)::
 """
 
 from .accel import BSP, BVH, painter_order, BruteForce, Grid, Octree
+from .accel import Instances
 from .geometry import Mesh, load
 from .query import (Containment, Hits, all_hits, any_hit, closest_hit, containment, contains,
                     count_hits)
@@ -23,7 +24,7 @@ from .renderer import Material, PointLight, Scene, render
 
 __version__ = "0.1.0"
 
-__all__ = ["Mesh", "load", "Rays", "unchecked_rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Hits", "closest_hit",
+__all__ = ["Mesh", "load", "Rays", "unchecked_rays", "Camera", "BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Instances", "Hits", "closest_hit",
            "any_hit", "all_hits", "count_hits", "contains", "containment", "Containment", "spawn", "Frame", "Scene", "Material",
            "PointLight", "render", "hit_normals", "shading_normals", "Lidar", "LidarScan", "scan",
            "range_image", "point_cloud", "intensity", "ClosestPoint", "closest_point", "distance",

@@ -281,6 +281,10 @@ class TriangleTable:
         c = self.coords.at[rows.astype(jnp.uint32)].get(mode="promise_in_bounds")
         return c[..., 0:3], c[..., 3:6], c[..., 6:9]
 
+    def row_prim(self, rows: jax.Array) -> jax.Array:
+        """``prim`` of rows ``rows`` (in range everywhere)."""
+        return self.prim.at[rows.astype(jnp.uint32)].get(mode="promise_in_bounds")
+
     def padded(self, rows: int) -> "TriangleTable":
         """The table with rows of zeros (``prim = -1``) appended up to ``rows``, for the
         padded traversal views; differentiable (a concatenation)."""

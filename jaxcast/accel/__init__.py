@@ -6,5 +6,6 @@ from .bsp import BSP, painter_order
 from .bvh import BVH
 from .grid import Grid
 from .octree import Octree
+from .instances import Instances
 
-__all__ = ["BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree"]
+__all__ = ["BVH", "BruteForce", "BSP", "painter_order", "Grid", "Octree", "Instances"]

@@ -78,6 +78,11 @@ class Accelerator:
     * :meth:`traversal_view`: the arrays the jitted queries receive.
     * :meth:`face_coords`: the input face of a row, where hits are re-evaluated;
       :attr:`point_triangles`: the rows point queries report.
+    * How rows are reported (structures whose rows are not one triangle table's, such as
+      :class:`~jaxcast.accel.instances.Instances`, override them): :attr:`hit_rows`
+      (the table accumulators read hit rows' corners and face order from),
+      :meth:`hit_geom_prim`, :meth:`point_face_coords`, :meth:`point_geom_prim`,
+      :meth:`coordinate_extent`.
     * :meth:`row_vertex_ids`, :meth:`row_faces`: which rows share vertices (signed
       distance's pseudonormals).
     * :meth:`refit` (structures that cannot refit raise), :attr:`nbytes`,
@@ -147,6 +152,33 @@ class Accelerator:
         ``rows`` belong to, from which hits are re-evaluated: the rows themselves, except
         where a structure splits faces into pieces (the BSP's fragments)."""
         return self.triangles.coords[rows]
+
+    @property
+    def hit_rows(self) -> Any:
+        """What accumulators read of the rows traversal reports: ``corners(rows)`` (the
+        three ``rows.shape + (3,)`` corners, in the rays' space) and ``row_prim(rows)``
+        (a face index that orders duplicates). :attr:`triangles` by default."""
+        return self.triangles
+
+    def hit_geom_prim(self, rows: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(geom, prim)`` that hits on rows ``rows`` (in range) report: the mesh of the
+        list the structure was built from and the face within it."""
+        return self.triangles.split_prim(self.triangles.prim[rows])
+
+    def point_face_coords(self, rows: jax.Array) -> jax.Array:
+        """``rows.shape + (9,)`` coordinates of rows ``rows`` of :attr:`point_triangles`
+        (what point traversal reports), where closest points are re-evaluated."""
+        return self.point_triangles.coords[rows]
+
+    def point_geom_prim(self, rows: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(geom, prim)`` that closest points on rows ``rows`` report."""
+        table = self.point_triangles
+        return table.split_prim(table.prim[rows])
+
+    def coordinate_extent(self) -> jax.Array:
+        """Largest coordinate magnitude of the geometry in the rays' space (rounding in
+        the kernels is relative to it); no gradient."""
+        return jnp.max(jnp.abs(jax.lax.stop_gradient(self.triangles.coords)))
 
     @property
     def point_triangles(self) -> TriangleTable:

@@ -43,7 +43,7 @@ class Accumulator(Protocol):
 
 def coordinate_scale(accel, dtype) -> jax.Array:
     """Largest coordinate magnitude of the mesh: rounding in the kernels is relative to it."""
-    return jnp.max(jnp.abs(jax.lax.stop_gradient(accel.triangles.coords).astype(dtype)))
+    return accel.coordinate_extent().astype(dtype)
 
 
 class ClosestAccumulator:
@@ -124,7 +124,7 @@ class KNearestAccumulator:
         n = face_normal(*(c.astype(t.dtype) for c in self.triangles.corners(row)))
         facing = jnp.sign(n[..., 0] * state["dx"] + n[..., 1] * state["dy"]
                           + n[..., 2] * state["dz"]).astype(jnp.int8)
-        prim = self.triangles.prim.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
+        prim = self.triangles.row_prim(row)
 
         st, srow, sprim, sface = state["t"], state["row"], state["prim"], state["facing"]
         t_ = t[..., None]

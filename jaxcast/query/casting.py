@@ -29,7 +29,7 @@ def _padded_rays(rays, size: int):
                           pad_rows(jnp.broadcast_to(rays.tmax, (rays.count,)), size, EMPTY_TMAX))
 
 
-def _hits_of_rows(accel, rays, t_found, row, prim_of_row=None) -> Hits:
+def _hits_of_rows(accel, rays, t_found, row) -> Hits:
     """:class:`Hits` for the triangle-table rows traversal found (``row = -1``: miss),
     with ``t, u, v`` re-evaluated smoothly. ``row`` is ``(N,)`` or ``(N, k)``."""
     dtype = t_found.dtype
@@ -41,8 +41,9 @@ def _hits_of_rows(accel, rays, t_found, row, prim_of_row=None) -> Hits:
     origins = jnp.repeat(rays.origins.astype(dtype), k, axis=0)
     directions = jnp.repeat(rays.directions.astype(dtype), k, axis=0)
     t, u, v = smooth_hit(coords, origins, directions, hit.reshape(-1), t_found.reshape(-1))
-    prim = accel.triangles.prim[safe].reshape(shape) if prim_of_row is None else prim_of_row
-    geom, prim = accel.triangles.split_prim(jnp.where(hit, prim, -1))
+    geom, prim = accel.hit_geom_prim(safe)
+    geom = jnp.where(hit, geom.reshape(shape), -1)
+    prim = jnp.where(hit, prim.reshape(shape), -1)
     return Hits(t=t.reshape(shape), prim=prim, u=u.reshape(shape), v=v.reshape(shape), geom=geom,
                 row=jnp.where(hit, row, -1).astype(jnp.int32))
 
@@ -62,9 +63,9 @@ def all_hits_of(accel, rays, max_hits: int, kernel: str, pool_size: int) -> Hits
     """:func:`all_hits` inside a jitted program: ``accel`` a traversal view, ``rays``
     checked, the static arguments validated."""
     table = ray_table(accel, rays)
-    acc = KNearestAccumulator(max_hits, accel.triangles, coordinate_scale(accel, table.dtype))
+    acc = KNearestAccumulator(max_hits, accel.hit_rows, coordinate_scale(accel, table.dtype))
     state = trace(accel, table, acc, kernel, pool_size)
-    hits = _hits_of_rows(accel, rays, state["t"], state["row"], prim_of_row=state["prim"])
+    hits = _hits_of_rows(accel, rays, state["t"], state["row"])
     # The smooth re-evaluation may swap neighbours closer than rounding: sort again.
     order = jnp.argsort(jax.lax.stop_gradient(hits.t), axis=-1, stable=True)
     return Hits(*(jnp.take_along_axis(x, order, axis=-1) for x in hits))

@@ -45,10 +45,13 @@ class ClosestPoint(NamedTuple):
         ``max_distance``.
       distance: ``(N,)`` Euclidean distance to it; ``inf`` where nothing is within
         ``max_distance``.
-      prim: ``(N,)`` int32 face index in the input mesh; ``-1`` where nothing is
-        within ``max_distance``.
+      prim: ``(N,)`` int32 face index in the input mesh (for a structure built from a
+        list of meshes: within mesh ``geom``; for :class:`~jaxcast.Instances`: within
+        instance ``geom``'s mesh); ``-1`` where nothing is within ``max_distance``.
       u, v: ``(N,)`` barycentrics, ``point = (1-u-v) v0 + u v1 + v v2``; 0 where
         nothing was found.
+      geom: ``(N,)`` int32 index of the mesh in the list the structure was built from
+        (0 for one mesh), or of the instance; ``-1`` where nothing was found.
     """
 
     point: jax.Array
@@ -56,6 +59,7 @@ class ClosestPoint(NamedTuple):
     prim: jax.Array
     u: jax.Array
     v: jax.Array
+    geom: jax.Array
 
 
 def _point_lanes(table: jax.Array, ids: jax.Array) -> kernels.PointLanes:
@@ -92,13 +96,14 @@ def _evaluate(accel, points, row):
     ``points`` and the triangles' coordinates."""
     hit = row >= 0
     safe = jnp.where(hit, row, 0)
-    coords = accel.point_triangles.coords.astype(points.dtype)
+    tri = accel.point_face_coords(safe).astype(points.dtype)
     still = jax.lax.stop_gradient(points)
     lanes = kernels.PointLanes(px=still[:, 0], py=still[:, 1], pz=still[:, 2],
                                max_d2=jnp.zeros_like(still[:, 0]))
-    found = kernels.closest_point_on_triangle(lanes, jax.lax.stop_gradient(coords), safe)
+    found = kernels.closest_point_on_triangle(lanes, jax.lax.stop_gradient(tri),
+                                              jnp.arange(tri.shape[0]))
     feature = found[3]
-    r, u, v = kernels.closest_point_smooth(points, coords[safe], feature)
+    r, u, v = kernels.closest_point_smooth(points, tri, feature)
     d2 = jnp.sum(r * r, axis=-1)
     pos = d2 > 0
     dist = jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, 1)), 0)  # no NaN gradient at 0
@@ -112,11 +117,13 @@ def _closest_point_impl(accel, batch, pool_size: int) -> ClosestPoint:
     e = _evaluate(accel, points, row)
     hit = e["hit"]
     inf = jnp.asarray(jnp.inf, points.dtype)
+    geom, prim = accel.point_geom_prim(e["safe"])
     return ClosestPoint(
         point=jnp.where(hit[:, None], points + e["r"], inf),
         distance=jnp.where(hit, e["d"], inf),
-        prim=jnp.where(hit, accel.point_triangles.prim[e["safe"]], -1),
-        u=jnp.where(hit, e["u"], 0), v=jnp.where(hit, e["v"], 0))
+        prim=jnp.where(hit, prim, -1),
+        u=jnp.where(hit, e["u"], 0), v=jnp.where(hit, e["v"], 0),
+        geom=jnp.where(hit, geom, -1))
 
 
 _closest_point = jax.jit(_closest_point_impl, static_argnames=("pool_size",))
@@ -270,7 +277,8 @@ def closest_point(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     n = points.shape[0]
     if n == 0:
         return ClosestPoint(jnp.zeros((0, 3), dtype), jnp.zeros((0,), dtype),
-                            jnp.zeros((0,), jnp.int32), jnp.zeros((0,), dtype), jnp.zeros((0,), dtype))
+                            jnp.zeros((0,), jnp.int32), jnp.zeros((0,), dtype), jnp.zeros((0,), dtype),
+                            jnp.zeros((0,), jnp.int32))
     return dispatch(_closest_point, accel, (points, max_distance),
                     pad=_padded_points, pool_size=pool_size)
 
