@@ -182,15 +182,15 @@ def as_one_mesh(meshes: Any, name: str = "mesh") -> tuple["Mesh", np.ndarray]:
         raise ValueError(f"{name} hold {offsets[-1]} faces together; at most 2^31 - 1 fit")
     if len(meshes) == 1:
         return meshes[0], offsets.astype(np.int32)
-    if any(isinstance(m.vertices, jax.core.Tracer) for m in meshes):
-        raise ValueError(f"{name} must have concrete vertices to build; inside jit, use refit")
     vertex_starts = np.cumsum([0] + [m.num_vertices for m in meshes])[:-1]
     dtype = np.result_type(*[m.vertices.dtype for m in meshes])
-    vertices = np.concatenate([np.asarray(m.vertices, dtype) for m in meshes])
+    # Traced vertices (a build inside jit) are joined by JAX; faces stay concrete.
+    xp = jnp if any(isinstance(m.vertices, jax.core.Tracer) for m in meshes) else np
+    vertices = xp.concatenate([xp.asarray(m.vertices).astype(dtype) for m in meshes])
     faces = np.concatenate([np.asarray(m.faces, np.int64) + s for m, s in zip(meshes, vertex_starts)])
     normals = None
     if all(m.vertex_normals is not None for m in meshes):
-        normals = np.concatenate([np.asarray(m.vertex_normals, dtype) for m in meshes])
+        normals = xp.concatenate([xp.asarray(m.vertex_normals).astype(dtype) for m in meshes])
     return Mesh(vertices, faces, normals), offsets.astype(np.int32)
 
 

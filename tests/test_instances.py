@@ -1,0 +1,256 @@
+"""Instances (a two-level BVH) against the flattened scene: every instance's mesh
+transformed in float64 and concatenated, answered by the float64 brute-force references
+of jaxcast.testing. Transforms include reflections and non-uniform scales."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import jaxcast as jc
+from conftest import N_RAYS, assert_closest_hits_match, float32_ambiguity
+from jaxcast.testing import all_hits_reference, closest_point as reference_closest_point
+from jaxcast.testing import closest_point_triangles, random_rays
+
+
+def random_transforms(rng, n: int, spread: float = 4.0) -> np.ndarray:
+    """``(n, 4, 4)`` affine maps: a random rotation, a non-uniform scale in [0.5, 2],
+    a reflection for about half of them, a translation within ``spread``."""
+    out = np.zeros((n, 4, 4))
+    out[:, 3, 3] = 1
+    for i in range(n):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        scale = rng.uniform(0.5, 2.0, 3) * np.where(rng.random() < 0.5, -1, 1)
+        out[i, :3, :3] = q @ np.diag(scale)
+        out[i, :3, 3] = rng.uniform(-spread, spread, 3)
+    return out
+
+
+def flattened(meshes, mesh_index, transforms):
+    """``(vertices float64, faces, face offsets per instance)`` of the scene as one mesh."""
+    verts, faces, first, off = [], [], [0], 0
+    for k, t in zip(mesh_index, transforms):
+        m = meshes[k]
+        v = np.asarray(m.vertices, np.float64) @ t[:3, :3].T + t[:3, 3]
+        verts.append(v)
+        faces.append(np.asarray(m.faces) + off)
+        off += len(v)
+        first.append(first[-1] + m.num_faces)
+    return np.concatenate(verts), np.concatenate(faces), np.asarray(first)
+
+
+def global_prim(hits, first) -> np.ndarray:
+    geom, prim = np.asarray(hits.geom), np.asarray(hits.prim)
+    return np.where(prim >= 0, first[np.maximum(geom, 0)] + prim, -1)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(11)
+    shapes = [trimesh.creation.icosphere(subdivisions=2), trimesh.creation.box(),
+              trimesh.creation.capsule(height=1.0, radius=0.4, count=[8, 8])]
+    meshes = [jc.Mesh(s.vertices.astype(np.float32), s.faces) for s in shapes]
+    mesh_index = np.array([0, 1, 2, 0, 1, 2, 0, 2, 1, 0, 2, 0])
+    transforms = random_transforms(rng, len(mesh_index), spread=2.5)
+    inst = jc.Instances.build(meshes, mesh_index, transforms)
+    v, f, first = flattened(meshes, mesh_index, transforms)
+    lo, hi = v.min(0), v.max(0)
+    o, d = random_rays(np.random.default_rng(12), lo, hi, N_RAYS, target_spread=0.4)
+    return SimpleNamespace(meshes=meshes, mesh_index=mesh_index, transforms=transforms,
+                           inst=inst, v=v, f=f, first=first, o=o, d=d, shapes=shapes)
+
+
+@pytest.mark.xla_numerics
+def test_closest_hits_match_the_flattened_scene_in_float64(scene):
+    """Same instance, face and t (within the rounding bound, and 1e-5 relative) as the
+    float64 brute force over the flattened scene, on every ray float32 cannot decide
+    differently; any_hit agrees with it, and the crossing counts on every ray whose
+    crossings are all clear."""
+    rays = jc.Rays(scene.o, scene.d)
+    hits = jc.closest_hit(scene.inst, rays)
+    flat = SimpleNamespace(prim=global_prim(hits, scene.first), t=np.asarray(hits.t))
+    coord_scale = float(np.abs(scene.v).max())
+    clear, t_ref, p_ref = assert_closest_hits_match(flat, scene.v, scene.f, scene.o, scene.d,
+                                                    coord_scale=coord_scale)
+    assert (p_ref[clear] >= 0).mean() > 0.1  # the rays do meet the instances
+    hit = clear & (p_ref >= 0)
+    np.testing.assert_allclose(flat.t[hit], t_ref[hit], rtol=1e-5)
+    anyh = np.asarray(jc.any_hit(scene.inst, rays))
+    assert np.array_equal(anyh[clear], p_ref[clear] >= 0)
+    amb = float32_ambiguity(scene.v, scene.f, scene.o, scene.d, coord_scale=coord_scale)
+    counts = np.asarray(jc.count_hits(scene.inst, rays))
+    ref = np.array([len(h) for h in all_hits_reference(scene.v, scene.f, scene.o, scene.d)])
+    sure = ~amb.crossings
+    assert sure.mean() > 0.95
+    assert np.array_equal(counts[sure], ref[sure])
+
+
+def test_world_normals_and_closest_points_match_the_flattened_scene(scene):
+    """hit_normals are the world-space normals of the flattened faces (reflections
+    flip the winding, and so the normal, exactly as flattening does); closest points
+    and distances equal the float64 reference over the flattened scene."""
+    rays = jc.Rays(scene.o, scene.d)
+    hits = jc.closest_hit(scene.inst, rays)
+    n = np.asarray(jc.hit_normals(scene.inst, hits))
+    p = global_prim(hits, scene.first)
+    hit = p >= 0
+    tri = scene.v[scene.f[p[hit]]]
+    ref = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    np.testing.assert_allclose(n[hit], ref, atol=2e-4)
+    assert np.all(n[~hit] == 0)
+
+    rng = np.random.default_rng(13)
+    lo, hi = scene.v.min(0), scene.v.max(0)
+    points = rng.uniform(lo - 1, hi + 1, (N_RAYS, 3)).astype(np.float32)
+    cp = jc.closest_point(scene.inst, points)
+    ref_point, ref_d, ref_face = reference_closest_point(scene.v, scene.f, points)[:3]
+    np.testing.assert_allclose(np.asarray(cp.distance), ref_d, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(cp.point), ref_point, atol=1e-4)
+    # The reported face is a nearest one (of faces meeting at the nearest edge or
+    # vertex, any may be reported): its float64 distance is the nearest distance.
+    tri = scene.v[scene.f[global_prim(cp, scene.first)]]
+    q = closest_point_triangles(points.astype(np.float64), tri[:, 0], tri[:, 1], tri[:, 2])
+    np.testing.assert_allclose(np.linalg.norm(q - points, axis=1), ref_d, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jc.distance(scene.inst, points)),
+                               np.asarray(cp.distance))
+
+
+@pytest.mark.xla_numerics
+def test_rays_into_vertices_and_edges_of_a_transformed_closed_mesh_never_leak():
+    """From inside a closed mesh that is reflected, sheared and scaled non-uniformly,
+    rays aimed exactly at the world images of its vertices and edge midpoints (float32,
+    so within an ulp of the feature) all hit: the kernel runs on the object-space
+    triangles, watertight within an instance."""
+    rng = np.random.default_rng(5)
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    mesh = jc.Mesh(tm.vertices.astype(np.float32), tm.faces)
+    t = np.eye(4)
+    t[:3, :3] = np.array([[-1.7, 0.3, 0.0], [0.2, 0.6, 0.1], [0.0, -0.4, 2.3]])
+    t[:3, 3] = [3.0, -2.0, 1.5]
+    inst = jc.Instances.build([mesh, mesh], [0, 0], np.stack([t, np.eye(4)]))
+    verts = tm.vertices[rng.choice(len(tm.vertices), N_RAYS // 2, replace=False)]
+    edges = tm.edges_unique[rng.choice(len(tm.edges_unique), N_RAYS // 2, replace=False)]
+    targets = np.concatenate([verts, tm.vertices[edges].mean(axis=1)])
+    world = targets @ t[:3, :3].T + t[:3, 3]
+    o = np.broadcast_to(t[:3, 3], world.shape)
+    rays = jc.Rays(o.astype(np.float32), (world - o).astype(np.float32))
+    hits = jc.closest_hit(inst, rays)
+    assert np.all(np.asarray(hits.geom) == 0), "a ray leaked out of the transformed sphere"
+    np.testing.assert_allclose(np.asarray(hits.t), 1.0, rtol=1e-5)  # convex: at the target
+    assert np.all(np.asarray(jc.any_hit(inst, rays)))
+
+
+def test_move_under_jit_and_vmap_matches_building_each_environment(scene):
+    """vmap over environments of jit(move + closest_hit), with per-environment rays,
+    equals building each environment's instances on the host."""
+    rng = np.random.default_rng(21)
+    envs = np.stack([random_transforms(rng, len(scene.mesh_index)) for _ in range(2)])
+    rays_o = np.stack([scene.o[:64], scene.o[64:128]]).astype(np.float32)
+    rays_d = np.stack([scene.d[:64], scene.d[64:128]]).astype(np.float32)
+
+    @jax.jit
+    def step(transforms, o, d):
+        return jax.vmap(lambda T, o, d: jc.closest_hit(scene.inst.move(T), jc.Rays(o, d)))(
+            transforms, o, d)
+
+    hits = step(jnp.asarray(envs, jnp.float32), rays_o, rays_d)
+    for e in range(2):
+        built = jc.Instances.build(scene.meshes, scene.mesh_index, envs[e])
+        ref = jc.closest_hit(built, jc.Rays(rays_o[e], rays_d[e]))
+        assert np.array_equal(np.asarray(hits.geom[e]), np.asarray(ref.geom))
+        assert np.array_equal(np.asarray(hits.prim[e]), np.asarray(ref.prim))
+        np.testing.assert_allclose(np.asarray(hits.t[e]), np.asarray(ref.t), rtol=1e-5)
+
+
+def test_gradients_with_respect_to_a_transform_match_finite_differences(scene):
+    """d(sum of t)/d(transforms) and d(sum of distances)/d(transforms) through move,
+    against central differences in float64 on the flattened scene (the hit faces and
+    nearest faces fixed)."""
+    rays = jc.Rays(scene.o[:256], scene.d[:256])
+    points = np.random.default_rng(3).uniform(-3, 3, (64, 3)).astype(np.float32)
+    T0 = jnp.asarray(scene.transforms, jnp.float32)
+    base = jc.closest_hit(scene.inst, rays)
+    geom, prim = np.asarray(base.geom), np.asarray(base.prim)
+    near = jc.closest_point(scene.inst, points)
+
+    def loss(T):
+        inst = scene.inst.move(T)
+        h = jc.closest_hit(inst, rays)
+        d = jc.distance(inst, points)
+        return jnp.sum(jnp.where(h.hit, h.t, 0)), jnp.sum(d)
+
+    g_t = jax.grad(lambda T: loss(T)[0])(T0)
+    g_d = jax.grad(lambda T: loss(T)[1])(T0)
+
+    def flat_values(T):
+        v, f, first = flattened(scene.meshes, scene.mesh_index, T)
+        hit = prim >= 0
+        tri = v[f[first[geom[hit]] + prim[hit]]]
+        o = np.asarray(scene.o[:256], np.float64)[hit]
+        d = np.asarray(scene.d[:256], np.float64)[hit]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        t = np.sum(n * (tri[:, 0] - o), 1) / np.sum(n * d, 1)
+        # Each point's distance to its own nearest face.
+        tri = v[f[first[np.asarray(near.geom)] + np.asarray(near.prim)]]
+        q = closest_point_triangles(points.astype(np.float64), tri[:, 0], tri[:, 1], tri[:, 2])
+        return t.sum(), np.linalg.norm(q - points, axis=1).sum()
+
+    rng = np.random.default_rng(4)
+    h = 1e-4
+    for _ in range(4):
+        i, r, c = rng.integers(0, len(scene.mesh_index)), rng.integers(0, 3), rng.integers(0, 4)
+        plus, minus = scene.transforms.copy(), scene.transforms.copy()
+        plus[i, r, c] += h
+        minus[i, r, c] -= h
+        fd_t = (flat_values(plus)[0] - flat_values(minus)[0]) / (2 * h)
+        np.testing.assert_allclose(float(g_t[i, r, c]), fd_t, rtol=2e-3, atol=2e-3)
+        fd_d = (flat_values(plus)[1] - flat_values(minus)[1]) / (2 * h)
+        np.testing.assert_allclose(float(g_d[i, r, c]), fd_d, rtol=2e-3, atol=2e-3)
+
+
+def test_bad_transforms_and_indices_raise_naming_the_argument(scene):
+    meshes, idx, T = scene.meshes, scene.mesh_index, scene.transforms
+    singular = T.copy()
+    singular[0, :3, 0] = 0
+    not_affine = T.copy()
+    not_affine[1, 3, 0] = 0.5
+    nan = T.copy()
+    nan[2, 0, 0] = np.nan
+    for bad in (singular, not_affine, nan, T[:, :3]):
+        with pytest.raises(ValueError, match="transforms"):
+            jc.Instances.build(meshes, idx, bad)
+        with pytest.raises(ValueError, match="transforms"):
+            scene.inst.move(bad)
+    with pytest.raises(ValueError, match="mesh_index"):
+        jc.Instances.build(meshes, np.where(idx == 2, 3, idx), T)
+    with pytest.raises(ValueError, match="mesh_index"):
+        jc.Instances.build(meshes, -idx, T)
+    with pytest.raises(ValueError, match="meshes"):
+        jc.Instances.build([meshes[0], "box"], idx, T)
+
+
+def test_bvh_of_a_list_of_meshes_builds_inside_jit(scene):
+    """BVH.build([meshes]) with traced vertices (the device build) reports the same
+    geometry ids and faces as the build outside jit."""
+    rays = jc.Rays(scene.o[:64], scene.d[:64])
+    v, f, first = flattened(scene.meshes, scene.mesh_index[:3], scene.transforms[:3])
+    parts = [jc.Mesh(v[f[first[i]:first[i + 1]]].reshape(-1, 3).astype(np.float32),
+                     np.arange(3 * (first[i + 1] - first[i])).reshape(-1, 3)) for i in range(3)]
+
+    @jax.jit
+    def traced(vs):
+        bvh = jc.BVH.build([jc.Mesh(x, p.faces) for x, p in zip(vs, parts)])
+        h = jc.closest_hit(bvh, rays)
+        return h.geom, h.prim
+
+    geom, prim = traced([p.vertices for p in parts])
+    ref = jc.closest_hit(jc.BVH.build(parts), rays)
+    assert np.array_equal(np.asarray(geom), np.asarray(ref.geom))
+    assert np.array_equal(np.asarray(prim), np.asarray(ref.prim))
+    assert (np.asarray(ref.geom) >= 0).any()
