@@ -149,10 +149,8 @@ class Instances(Accelerator):
     """
 
     triangles: TriangleTable  # bottom rows of every mesh, object space; prim: face in its mesh
-    node_bounds: jax.Array  # (B, 12) bottom child boxes, object space
-    node_children: jax.Array  # (B, 2) bottom child codes
-    top_bounds: jax.Array  # (T, 12) top child boxes, world space
-    top_children: jax.Array  # (T, 2) top child codes
+    node_bounds: jax.Array  # (B + T, 12) child boxes: bottom (object space), then top (world)
+    node_children: jax.Array  # (B + T, 2) child codes: bottom, then top
     transforms: jax.Array  # (M, 4, 4) object-to-world, as given
     inverse: jax.Array  # (M, 12) world-to-object rows (3x4)
     min_scale2: jax.Array  # (M,) squared smallest singular value of the linear part
@@ -164,6 +162,7 @@ class Instances(Accelerator):
     stack_size: int = static_field()
     bottom_stack: int = static_field()
     info: BuildInfo = static_field()
+    top_offset: int = static_field()  # B: where the top tree's rows start
 
     # --- building -------------------------------------------------------------------
     @classmethod
@@ -219,11 +218,11 @@ class Instances(Accelerator):
             mesh_boxes=jnp.asarray(mesh_boxes),
         )
         bottom_stack = max(b.stack_size for b in bvhs)
-        placeholder = cls(top_bounds=None, top_children=None, transforms=None, inverse=None,
-                          min_scale2=None, stack_size=0, bottom_stack=bottom_stack,
-                          info=BuildInfo(0.0), **bottom)
+        placeholder = cls(transforms=None, inverse=None, min_scale2=None, stack_size=0,
+                          bottom_stack=bottom_stack, info=BuildInfo(0.0),
+                          top_offset=int(bounds.shape[0]), **bottom)
         inst = placeholder.move(jnp.asarray(np.asarray(transforms), dtype), _checked=True)
-        jax.block_until_ready(inst.top_bounds)
+        jax.block_until_ready(inst.node_bounds)
         info = BuildInfo(time.perf_counter() - t0, (
             ("meshes", len(meshes)), ("instances", int(mesh_index.shape[0])),
             ("bottom_triangles", int(counts.sum())), ("instanced_triangles", int(first[-1])),
@@ -251,7 +250,12 @@ class Instances(Accelerator):
         sv = jnp.linalg.svd(fixed[:, :3, :3], compute_uv=False)
         lo, hi = self._world_boxes(rows)
         top = _top_tree(lo, hi)
-        return replace(self, top_bounds=top.node_bounds, top_children=_top_codes(top),
+        # The bottom levels stay; the top tree's rows are replaced (both levels in one
+        # table, so each traversal step gathers a node once).
+        b = self.top_offset
+        bounds = jnp.concatenate([self.node_bounds[:b], top.node_bounds.astype(dtype)])
+        children = jnp.concatenate([self.node_children[:b], _top_codes(top)])
+        return replace(self, node_bounds=bounds, node_children=children,
                        transforms=transforms, inverse=inverse.reshape(m, 12),
                        min_scale2=(sv[:, -1] * sv[:, -1]).astype(dtype),
                        stack_size=top.stack_size + self.bottom_stack)
@@ -323,7 +327,7 @@ class Instances(Accelerator):
         return self.hit_geom_prim(rows)
 
     def coordinate_extent(self) -> jax.Array:
-        b = jax.lax.stop_gradient(self.top_bounds[0]).reshape(2, 2, 3)
+        b = jax.lax.stop_gradient(self.node_bounds[self.top_offset]).reshape(2, 2, 3)
         full = jnp.all(b[:, 0] <= b[:, 1], axis=-1)
         mag = jnp.max(jnp.abs(b), axis=(1, 2))
         return jnp.max(jnp.where(full, mag, 0))
@@ -335,7 +339,7 @@ class Instances(Accelerator):
     @property
     def nbytes(self) -> int:
         return array_bytes((self.triangles, self.node_bounds, self.node_children,
-                            self.top_bounds, self.top_children, self.transforms, self.inverse,
+                            self.transforms, self.inverse,
                             self.min_scale2, self.mesh_index, self.root, self.code_base,
                             self.first))
 
@@ -454,6 +458,12 @@ class Instances(Accelerator):
 
         return self._walk(st, acc, acc_state, lanes, local, triangle, child)
 
+    def _node_rows(self, table, is_internal, is_top, index):
+        """Rows of a node table (children or bounds) for internal nodes ``index`` of
+        either level."""
+        row = jnp.where(is_top, index + self.top_offset, index)
+        return gather_rows(table, jnp.where(is_internal, row, 0))
+
     def _walk(self, st: dict, acc, acc_state, lanes, local, triangle, child):
         node, stack, sp, queue, inst = st["node"], st["stack"], st["sp"], st["queue"], st["inst"]
         acc_state = acc.update(acc_state, st["tri_t"] < jnp.inf, st["tri_t"], st["tri_code"])
@@ -478,10 +488,7 @@ class Instances(Accelerator):
         near0, near1 = st["near0"], st["near1"]
         hit0, hit1 = near0 < jnp.inf, near1 < jnp.inf
         index = node & _INDEX
-        kids = jnp.where(
-            is_top[..., None],
-            gather_rows(self.top_children, jnp.where(is_internal & is_top, index, 0)),
-            gather_rows(self.node_children, jnp.where(is_internal & ~is_top, index, 0)))
+        kids = self._node_rows(self.node_children, is_internal, is_top, index)
         first_is_1 = hit1 & (~hit0 | (near1 < near0))
         first = jnp.where(first_is_1, kids[..., 1], kids[..., 0])
         second = jnp.where(first_is_1, kids[..., 0], kids[..., 1])
@@ -522,10 +529,7 @@ class Instances(Accelerator):
         is_internal = (node >= 0) & (node != NO_NODE)
         is_top = (node & TOP) != 0
         index = node & _INDEX
-        b = jnp.where(
-            is_top[..., None],
-            gather_rows(self.top_bounds, jnp.where(is_internal & is_top, index, 0)),
-            gather_rows(self.node_bounds, jnp.where(is_internal & ~is_top, index, 0)))
+        b = self._node_rows(self.node_bounds, is_internal, is_top, index)
         tested = is_internal & (new_inst == inst) & (is_top != inside)
         near0 = child(ray, at, inside, [b[..., k] for k in range(6)], limit)
         near1 = child(ray, at, inside, [b[..., k] for k in range(6, 12)], limit)
