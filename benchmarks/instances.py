@@ -8,11 +8,13 @@
     (same instance and face, and ``t`` within 1e-5 relative).
 (b) 10,000 Stanford bunnies on a grid, a 512x512 camera: Mrays/s, build time, and the
     structure's memory against one bunny BVH plus 256 bytes per instance.
-(c) 256 environments, each 8 moving objects (spheres, boxes, capsules as triangle
-    meshes) and a 64x64 depth camera: one environment step (``move`` plus the depth
-    image), vmapped over the environments inside ``jit``, against rebuilding the
-    flattened BVH inside ``jit`` (the device build), against ``mjx.ray`` on the same
-    meshes and MuJoCo's ``mj_multiRay`` (C, one environment after another).
+(c) 256 environments, each 8 moving objects (``--c-scene models``: Spot, fandisk and
+    the rocker arm, 97k triangles together; ``primitives``: spheres, boxes, capsules)
+    and a 64x64 depth camera: one environment step (``move`` plus the depth image),
+    vmapped over the environments inside ``jit``, against rebuilding the flattened BVH
+    inside ``jit`` (the device build; timed over ``--rebuild-envs`` and scaled),
+    against ``mjx.ray`` on the same meshes (timed over ``--mjx-rays`` rays and scaled)
+    and MuJoCo's ``mj_multiRay`` (C, one environment after another).
 
 Prints one line per measurement (median of ``--repeats`` warm calls).
 """
@@ -140,14 +142,31 @@ def part_b(args, jc, jax):
     return dict(mrays=n / t / 1e6, nbytes=inst.nbytes, budget=budget)
 
 
-def _env_scene(rng, envs: int, objects: int, steps: int):
-    """Meshes, which mesh each object shows, and rigid transforms ``(steps, E, M, 4, 4)``
-    of objects drifting and spinning inside a 2 m box."""
+def _env_shapes(kind: str):
+    """``"models"``: the package's Spot, fandisk and rocker arm (5.9k, 12.9k, 20k
+    triangles) scaled to 0.4 m; ``"primitives"``: a sphere, a box and a capsule (320, 12
+    and 128 triangles)."""
     import trimesh
 
-    shapes = [trimesh.creation.icosphere(subdivisions=2, radius=0.25),
-              trimesh.creation.box(extents=(0.4, 0.3, 0.2)),
-              trimesh.creation.capsule(height=0.3, radius=0.12, count=[8, 8])]
+    if kind == "primitives":
+        return [trimesh.creation.icosphere(subdivisions=2, radius=0.25),
+                trimesh.creation.box(extents=(0.4, 0.3, 0.2)),
+                trimesh.creation.capsule(height=0.3, radius=0.12, count=[8, 8])]
+    from jaxcast.testing import load_trimesh
+
+    out = []
+    for name in ("spot", "fandisk", "rocker-arm"):
+        tm = load_trimesh(name)
+        lo, hi = tm.bounds
+        out.append(trimesh.Trimesh((tm.vertices - (lo + hi) / 2) * (0.4 / np.max(hi - lo)),
+                                   tm.faces, process=False))
+    return out
+
+
+def _env_scene(rng, envs: int, objects: int, steps: int, kind: str):
+    """Meshes, which mesh each object shows, and rigid transforms ``(steps, E, M, 4, 4)``
+    of objects drifting and spinning inside a 2 m box."""
+    shapes = _env_shapes(kind)
     mesh_index = np.arange(objects) % len(shapes)
     base = rng.uniform(-0.8, 0.8, (envs, objects, 3))
     vel = rng.normal(0, 0.05, (envs, objects, 3))
@@ -173,7 +192,9 @@ def part_c(args, jc, jax):
     envs, objects, size = args.envs, 8, 64
     rng = np.random.default_rng(2)
     steps = args.repeats + 1
-    shapes, mesh_index, T = _env_scene(rng, envs, objects, steps)
+    shapes, mesh_index, T = _env_scene(rng, envs, objects, steps, args.c_scene)
+    print(f"(c) scene {args.c_scene!r}: {objects} objects of {sum(len(shapes[k].faces) for k in mesh_index)} "
+          f"triangles together per environment", flush=True)
     meshes = [jc.Mesh(s.vertices.astype(np.float32), s.faces) for s in shapes]
     cam = jc.Camera.look_at(np.array([0.0, -2.6, 1.2]), np.zeros(3), fov_deg=60.0,
                             width=size, height=size)
@@ -202,20 +223,23 @@ def part_c(args, jc, jax):
     Tj = jnp.asarray(T, jnp.float32)
     depth = {}
     timing = {}
-    for name, fn in (("instances", step_instances), ("rebuild", step_rebuild)):
+    # The rebuild is timed over the first --rebuild-envs environments (its cost is
+    # linear in them) and scaled to all.
+    few = min(args.rebuild_envs, envs)
+    for name, fn, count in (("instances", step_instances, envs), ("rebuild", step_rebuild, few)):
         t0 = time.perf_counter()
-        depth[name] = np.asarray(jax.block_until_ready(fn(Tj[0])))
+        depth[name] = np.asarray(jax.block_until_ready(fn(Tj[0, :count])))
         compile_s = time.perf_counter() - t0
         times = []
         for s in range(1, steps):
             t0 = time.perf_counter()
-            jax.block_until_ready(fn(Tj[s]))
+            jax.block_until_ready(fn(Tj[s, :count]))
             times.append(time.perf_counter() - t0)
-        timing[name] = float(np.median(times))
+        timing[name] = float(np.median(times)) * envs / count
         print(f"(c) {name:9s}: {timing[name] * 1e3:.1f} ms per step of {envs} environments "
-              f"({timing[name] / envs * 1e6:.0f} us per environment; first call {compile_s:.1f} s)",
-              flush=True)
-    a, b = depth["instances"], depth["rebuild"]
+              f"({timing[name] / envs * 1e6:.0f} us per environment, timed over {count}; "
+              f"first call {compile_s:.1f} s)", flush=True)
+    a, b = depth["instances"][:few], depth["rebuild"]
     agree = np.mean((np.isinf(a) & np.isinf(b)) | (np.abs(a - b) <= 1e-4 * np.abs(b)))
     print(f"(c) depth agreement instances vs rebuilt BVH: {agree:.6f}; rebuild / instances "
           f"{timing['rebuild'] / timing['instances']:.1f}x", flush=True)
@@ -280,7 +304,8 @@ def part_c(args, jc, jax):
     def step_mjx(pos, mat):
         def one(p, r):
             d_ = dx.replace(geom_xpos=p, geom_xmat=r.reshape(-1, 3, 3))
-            return jax.vmap(lambda v: mjx.ray(mx, d_, o[0], v)[0])(jnp.asarray(unit, jnp.float32))
+            return jax.vmap(lambda v: mjx.ray(mx, d_, o[0], v)[0])(
+                jnp.asarray(unit[:args.mjx_rays], jnp.float32))
         return jax.vmap(one)(pos, mat)
 
     poses = [[geom_pose(T[s, e]) for e in range(mjx_envs)] for s in range(steps)]
@@ -294,9 +319,11 @@ def part_c(args, jc, jax):
         t0 = time.perf_counter()
         out = jax.block_until_ready(step_mjx(*stacked[s]))
         times.append(time.perf_counter() - t0)
-    per_env = float(np.median(times)) / mjx_envs
+    rays_timed = min(args.mjx_rays, len(unit))
+    per_env = float(np.median(times)) / mjx_envs * len(unit) / rays_timed
     timing["mjx.ray"] = per_env * envs
-    print(f"(c) mjx.ray: {per_env * 1e3:.1f} ms per environment (timed over {mjx_envs}; "
+    print(f"(c) mjx.ray: {per_env * 1e3:.1f} ms per environment (timed over {mjx_envs} "
+          f"environments x {rays_timed} rays, scaled to {len(unit)} rays; "
           f"{per_env * envs * 1e3:.0f} ms for {envs}), {timing['mjx.ray'] / timing['instances']:.0f}x "
           f"instances; first call {compile_s:.1f} s", flush=True)
     return timing
@@ -309,11 +336,18 @@ def main() -> None:
     parser.add_argument("--envs", type=int, default=256)
     parser.add_argument("--mjx-envs", type=int, default=4,
                         help="environments mjx.ray is timed over (it is slow; scaled to --envs)")
+    parser.add_argument("--mjx-rays", type=int, default=256,
+                        help="rays per environment mjx.ray is timed over (scaled to the camera's)")
+    parser.add_argument("--rebuild-envs", type=int, default=16,
+                        help="environments the rebuilt BVH is timed over (scaled to --envs)")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--c-scene", default="models", choices=("models", "primitives"),
+                        help="(c): the objects' meshes")
     parser.add_argument("--quick", action="store_true", help="small sizes, 2 repeats")
     args = parser.parse_args()
     if args.quick:
-        args.size, args.envs, args.repeats, args.mjx_envs = 128, 16, 2, 1
+        args.size, args.envs, args.repeats, args.mjx_envs, args.mjx_rays = 128, 16, 2, 1, 64
+        args.rebuild_envs = 2
 
     import jax
 

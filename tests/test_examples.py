@@ -76,3 +76,15 @@ def test_fit_light_example(tmp_path, capsys):
     before = np.abs(images["before"] - images["target"]).mean()
     after = np.abs(images["after"] - images["target"]).mean()
     assert before > 5 and after < 0.2 * before
+
+
+def test_moving_scene_example(tmp_path, capsys):
+    out = tmp_path / "moving"
+    assert _load("moving_scene").main(["--envs", "2", "--objects", "3", "--steps", "2",
+                                       "--size", "16", "--out", str(out)]) == 0
+    img = np.asarray(Image.open(out / "moving_scene.png"))
+    assert img.shape == (2 * 16, 2 * 16)  # two environments, first and last step
+    first, last = img[:16], img[16:]
+    assert (first > 0).any() and (last > 0).any()  # the cameras see objects
+    assert not np.array_equal(first, last)  # which moved between the steps
+    assert "environments" in capsys.readouterr().out

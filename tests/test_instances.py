@@ -233,6 +233,8 @@ def test_bad_transforms_and_indices_raise_naming_the_argument(scene):
         jc.Instances.build(meshes, -idx, T)
     with pytest.raises(ValueError, match="meshes"):
         jc.Instances.build([meshes[0], "box"], idx, T)
+    with pytest.raises(ValueError, match="Instances"):  # the sign needs one closed mesh
+        jc.signed_distance(scene.inst, np.zeros((1, 3)))
 
 
 def test_bvh_of_a_list_of_meshes_builds_inside_jit(scene):

@@ -28,9 +28,20 @@ the instance's mesh's bottom table; ``first[M]`` (the faces of the flattened sce
 must stay below ``2**31``. :meth:`Instances.face_coords` decodes a code by a binary
 search over ``first``.
 
-Node codes (int32): a bottom internal node ``n`` is ``n``; a top internal node ``n`` is
-``TOP | n`` (``TOP = 2**30``); a bottom leaf is the BVH's ``-1 - (row * 16 + count - 1)``
-in the concatenated table; the leaf of instance ``i`` is ``-1 - (TOP + i)``.
+Nodes: both levels share one node table, the bottom trees' rows first (each mesh's
+root where its rows start), then the top tree's ``M - 1`` rows (at least one) from
+``top_offset``; :meth:`Instances.move` replaces only those. Node codes (int32): a bottom
+internal node ``n`` is ``n``; top internal node ``n`` (row ``top_offset + n``) is ``TOP |
+n`` (``TOP = 2**30``); a bottom leaf is the BVH's ``-1 - (row * 16 + count - 1)`` in the
+concatenated triangle table; the leaf of instance ``i`` is ``-1 - (TOP + i)``.
+
+Under ``vmap`` over transforms each environment holds its own node table (the bottom
+rows are copied with the top ones), ``(B + M) * 56`` bytes per environment; the
+triangle table is shared.
+
+Signed distances and containment are not offered for instances (the sign of a point
+needs its nearest instance's own closed mesh): they raise ``ValueError``; flatten the
+scene into a :class:`~jaxcast.BVH` for them.
 """
 
 from __future__ import annotations
@@ -333,8 +344,9 @@ class Instances(Accelerator):
         return jnp.max(jnp.where(full, mag, 0))
 
     def row_vertex_ids(self) -> np.ndarray:
-        raise ValueError("signed distances of Instances use each instance's own mesh; "
-                         "see jaxcast.signed_distance")
+        raise ValueError("accel: signed_distance and contains do not accept Instances (the "
+                         "sign needs each instance's own closed mesh); build a jc.BVH of the "
+                         "flattened scene for them")
 
     @property
     def nbytes(self) -> int:
