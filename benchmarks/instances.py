@@ -329,9 +329,60 @@ def part_c(args, jc, jax):
     return timing
 
 
+def verify(args, jc, jax):
+    """1M random rays into 1,000 instances of 3 meshes (reflections, non-uniform scales)
+    against the flattened scene in float64 (a float64 BVH: ``jax_enable_x64``); rays
+    that disagree are checked against the float64 brute force for float32 ambiguity
+    (``tests/conftest.py``'s ``float32_ambiguity``)."""
+    import trimesh
+
+    sys.path.insert(0, os.path.join(HERE_TESTS))
+    from conftest import float32_ambiguity
+    from jaxcast.testing import random_rays as rays_towards
+
+    shapes = [trimesh.creation.icosphere(subdivisions=2), trimesh.creation.box(),
+              trimesh.creation.capsule(height=1.0, radius=0.4, count=[8, 8])]
+    meshes = [jc.Mesh(s.vertices.astype(np.float32), s.faces) for s in shapes]
+    rng = np.random.default_rng(7)
+    m = 1000
+    mesh_index = rng.integers(0, 3, m)
+    transforms = random_affine(rng, m)
+    transforms[:, :3, 3] = rng.uniform(-12, 12, (m, 3))
+    inst = jc.Instances.build(meshes, mesh_index, transforms)
+    v64, f, first = flattened(meshes, mesh_index, transforms, dtype=np.float64)
+    flat64 = jc.BVH.build(jc.Mesh(v64, f))
+    n = args.verify_rays
+    o, d = rays_towards(rng, v64.min(0), v64.max(0), n, target_spread=0.5)
+    o, d = o.astype(np.float32), d.astype(np.float32)
+    hi = jc.closest_hit(inst, jc.Rays(o, d))
+    hf = jc.closest_hit(flat64, jc.Rays(o.astype(np.float64), d.astype(np.float64)))
+    gp = np.where(np.asarray(hi.prim) >= 0, first[np.maximum(np.asarray(hi.geom), 0)]
+                  + np.asarray(hi.prim), -1)
+    pf, ti, tf = np.asarray(hf.prim), np.asarray(hi.t, np.float64), np.asarray(hf.t)
+    same = (gp == pf) & ((pf < 0) | (np.abs(ti - tf) <= 1e-5 * np.abs(tf)))
+    bad = np.flatnonzero(~same)
+    amb = float32_ambiguity(v64, f, o[bad], d[bad], coord_scale=float(np.abs(v64).max()))
+    # Ambiguous: float32 may decide the nearest face differently, or t (the same face)
+    # is off by no more than its float32 rounding bound (grazing rays).
+    t_within = (gp[bad] == pf[bad]) & (np.abs(ti[bad] - tf[bad]) <= amb.t_tol)
+    unexplained = bad[~(amb.closest | t_within)]
+    for r in unexplained[:4]:
+        print(f"  ray {r}: instances ({gp[r]}, t={ti[r]:.7g}) flattened ({pf[r]}, t={tf[r]:.7g})")
+    print(f"(verify) {n} rays, {m} instances of 3 meshes ({first[-1]} faces): agreement with "
+          f"the float64 flattened scene {same.mean():.7f} (hit {(pf >= 0).mean():.2f}); "
+          f"{bad.size} differ, {bad.size - unexplained.size} of them float32-ambiguous, "
+          f"{unexplained.size} not: agreement outside ambiguous rays "
+          f"{1 - unexplained.size / n:.7f}", flush=True)
+
+
+HERE_TESTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "tests")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", default="a,b,c")
+    parser.add_argument("--part", default="a,b,c",
+                        help="a, b, c (benchmarks) and verify (agreement on --verify-rays)")
+    parser.add_argument("--verify-rays", type=int, default=1_000_000)
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--envs", type=int, default=256)
     parser.add_argument("--mjx-envs", type=int, default=4,
@@ -351,9 +402,13 @@ def main() -> None:
 
     import jax
 
+    if "verify" in args.part.split(","):
+        jax.config.update("jax_enable_x64", True)  # the float64 reference
     import jaxcast as jc
 
     print(machine())
+    if "verify" in args.part.split(","):
+        verify(args, jc, jax)
     parts = args.part.split(",")
     if "a" in parts:
         part_a(args, jc, jax)
