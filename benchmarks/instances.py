@@ -93,7 +93,8 @@ def part_a(args, jc, jax):
         gp = np.where(np.asarray(hi.prim) >= 0, first[np.maximum(np.asarray(hi.geom), 0)]
                       + np.asarray(hi.prim), -1)
         pf, ti_, tf_ = np.asarray(hf.prim), np.asarray(hi.t), np.asarray(hf.t)
-        same = (gp == pf) & ((pf < 0) | (np.abs(ti_ - tf_) <= 1e-5 * np.abs(tf_)))
+        with np.errstate(invalid="ignore"):  # inf - inf on misses
+            same = (gp == pf) & ((pf < 0) | (np.abs(ti_ - tf_) <= 1e-5 * np.abs(tf_)))
         n = len(o)
         results[name] = (n / ti / 1e6, n / tf / 1e6, tf / ti, same.mean(), (pf >= 0).mean())
         print(f"(a) {name:6s} {n} rays: instances {n / ti / 1e6:.2f} Mrays/s, flattened "
@@ -240,7 +241,8 @@ def part_c(args, jc, jax):
               f"({timing[name] / envs * 1e6:.0f} us per environment, timed over {count}; "
               f"first call {compile_s:.1f} s)", flush=True)
     a, b = depth["instances"][:few], depth["rebuild"]
-    agree = np.mean((np.isinf(a) & np.isinf(b)) | (np.abs(a - b) <= 1e-4 * np.abs(b)))
+    with np.errstate(invalid="ignore"):
+        agree = np.mean((np.isinf(a) & np.isinf(b)) | (np.abs(a - b) <= 1e-4 * np.abs(b)))
     print(f"(c) depth agreement instances vs rebuilt BVH: {agree:.6f}; rebuild / instances "
           f"{timing['rebuild'] / timing['instances']:.1f}x", flush=True)
     try:
@@ -291,7 +293,9 @@ def part_c(args, jc, jax):
     t_ref = np.asarray(jax.block_until_ready(step_instances(Tj[steps - 1])))
     scale = np.linalg.norm(dirs, axis=1)
     ref = np.where(depth_mj < 0, np.inf, depth_mj / scale)
-    agree_mj = np.mean((np.isinf(ref) & np.isinf(t_ref)) | (np.abs(ref - t_ref) <= 1e-3 * np.abs(t_ref)))
+    with np.errstate(invalid="ignore"):
+        agree_mj = np.mean((np.isinf(ref) & np.isinf(t_ref))
+                           | (np.abs(ref - t_ref) <= 1e-3 * np.abs(t_ref)))
     print(f"(c) mj_multiRay: {timing['mj_multiRay'] * 1e3:.1f} ms per step "
           f"({timing['mj_multiRay'] / timing['instances']:.1f}x instances); depth agreement "
           f"{agree_mj:.4f}", flush=True)
@@ -359,7 +363,8 @@ def verify(args, jc, jax):
     gp = np.where(np.asarray(hi.prim) >= 0, first[np.maximum(np.asarray(hi.geom), 0)]
                   + np.asarray(hi.prim), -1)
     pf, ti, tf = np.asarray(hf.prim), np.asarray(hi.t, np.float64), np.asarray(hf.t)
-    same = (gp == pf) & ((pf < 0) | (np.abs(ti - tf) <= 1e-5 * np.abs(tf)))
+    with np.errstate(invalid="ignore"):  # inf - inf on misses
+        same = (gp == pf) & ((pf < 0) | (np.abs(ti - tf) <= 1e-5 * np.abs(tf)))
     bad = np.flatnonzero(~same)
     amb = float32_ambiguity(v64, f, o[bad], d[bad], coord_scale=float(np.abs(v64).max()))
     # Ambiguous: float32 may decide the nearest face differently, or t (the same face)

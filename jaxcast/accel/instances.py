@@ -28,16 +28,15 @@ the instance's mesh's bottom table; ``first[M]`` (the faces of the flattened sce
 must stay below ``2**31``. :meth:`Instances.face_coords` decodes a code by a binary
 search over ``first``.
 
-Nodes: both levels share one node table, the bottom trees' rows first (each mesh's
-root where its rows start), then the top tree's ``M - 1`` rows (at least one) from
-``top_offset``; :meth:`Instances.move` replaces only those. Node codes (int32): a bottom
-internal node ``n`` is ``n``; top internal node ``n`` (row ``top_offset + n``) is ``TOP |
-n`` (``TOP = 2**30``); a bottom leaf is the BVH's ``-1 - (row * 16 + count - 1)`` in the
+Nodes: the bottom trees' rows come first in ``node_bounds`` / ``node_children`` (each
+mesh's root where its rows start). As built, the top tree's ``M - 1`` rows (at least
+one) follow them from ``top_offset``, so a traversal step gathers each node once;
+:meth:`Instances.move` keeps them apart instead (``top_bounds`` / ``top_children``),
+so that under ``vmap`` over transforms the bottom rows stay one shared table and each
+environment holds only its top tree (a step then gathers from both tables). Node codes
+(int32): a bottom internal node ``n`` is ``n``; top internal node ``n`` is ``TOP | n``
+(``TOP = 2**30``); a bottom leaf is the BVH's ``-1 - (row * 16 + count - 1)`` in the
 concatenated triangle table; the leaf of instance ``i`` is ``-1 - (TOP + i)``.
-
-Under ``vmap`` over transforms each environment holds its own node table (the bottom
-rows are copied with the top ones), ``(B + M) * 56`` bytes per environment; the
-triangle table is shared.
 
 Signed distances and containment are not offered for instances (the sign of a point
 needs its nearest instance's own closed mesh): they raise ``ValueError``; flatten the
@@ -173,7 +172,12 @@ class Instances(Accelerator):
     stack_size: int = static_field()
     bottom_stack: int = static_field()
     info: BuildInfo = static_field()
-    top_offset: int = static_field()  # B: where the top tree's rows start
+    bottom_nodes: int = static_field()  # B: rows of the bottom trees in the node tables
+    # B where the top tree's rows follow the bottom ones in node_bounds / node_children
+    # (as built); -1 where they are top_bounds / top_children (after move).
+    top_offset: int = static_field()
+    top_bounds: Any = None  # (T, 12) top child boxes (world) after move, else None
+    top_children: Any = None  # (T, 2) top child codes after move, else None
 
     # --- building -------------------------------------------------------------------
     @classmethod
@@ -231,8 +235,12 @@ class Instances(Accelerator):
         bottom_stack = max(b.stack_size for b in bvhs)
         placeholder = cls(transforms=None, inverse=None, min_scale2=None, stack_size=0,
                           bottom_stack=bottom_stack, info=BuildInfo(0.0),
-                          top_offset=int(bounds.shape[0]), **bottom)
-        inst = placeholder.move(jnp.asarray(np.asarray(transforms), dtype), _checked=True)
+                          bottom_nodes=int(bounds.shape[0]), top_offset=-1, **bottom)
+        moved = placeholder.move(jnp.asarray(np.asarray(transforms), dtype), _checked=True)
+        # As built, both levels share one table: each traversal step gathers a node once.
+        inst = replace(moved, node_bounds=jnp.concatenate([moved.node_bounds, moved.top_bounds]),
+                       node_children=jnp.concatenate([moved.node_children, moved.top_children]),
+                       top_bounds=None, top_children=None, top_offset=placeholder.bottom_nodes)
         jax.block_until_ready(inst.node_bounds)
         info = BuildInfo(time.perf_counter() - t0, (
             ("meshes", len(meshes)), ("instances", int(mesh_index.shape[0])),
@@ -261,12 +269,12 @@ class Instances(Accelerator):
         sv = jnp.linalg.svd(fixed[:, :3, :3], compute_uv=False)
         lo, hi = self._world_boxes(rows)
         top = _top_tree(lo, hi)
-        # The bottom levels stay; the top tree's rows are replaced (both levels in one
-        # table, so each traversal step gathers a node once).
-        b = self.top_offset
-        bounds = jnp.concatenate([self.node_bounds[:b], top.node_bounds.astype(dtype)])
-        children = jnp.concatenate([self.node_children[:b], _top_codes(top)])
-        return replace(self, node_bounds=bounds, node_children=children,
+        # The bottom levels stay as they are, shared (not copied per environment under
+        # vmap); the top tree is kept apart from them.
+        b = self.bottom_nodes
+        return replace(self, node_bounds=self.node_bounds[:b], node_children=self.node_children[:b],
+                       top_bounds=top.node_bounds.astype(dtype), top_children=_top_codes(top),
+                       top_offset=-1,
                        transforms=transforms, inverse=inverse.reshape(m, 12),
                        min_scale2=(sv[:, -1] * sv[:, -1]).astype(dtype),
                        stack_size=top.stack_size + self.bottom_stack)
@@ -338,7 +346,8 @@ class Instances(Accelerator):
         return self.hit_geom_prim(rows)
 
     def coordinate_extent(self) -> jax.Array:
-        b = jax.lax.stop_gradient(self.node_bounds[self.top_offset]).reshape(2, 2, 3)
+        root = self.node_bounds[self.top_offset] if self.top_offset >= 0 else self.top_bounds[0]
+        b = jax.lax.stop_gradient(root).reshape(2, 2, 3)
         full = jnp.all(b[:, 0] <= b[:, 1], axis=-1)
         mag = jnp.max(jnp.abs(b), axis=(1, 2))
         return jnp.max(jnp.where(full, mag, 0))
@@ -351,7 +360,7 @@ class Instances(Accelerator):
     @property
     def nbytes(self) -> int:
         return array_bytes((self.triangles, self.node_bounds, self.node_children,
-                            self.transforms, self.inverse,
+                            self.top_bounds, self.top_children, self.transforms, self.inverse,
                             self.min_scale2, self.mesh_index, self.root, self.code_base,
                             self.first))
 
@@ -470,11 +479,15 @@ class Instances(Accelerator):
 
         return self._walk(st, acc, acc_state, lanes, local, triangle, child)
 
-    def _node_rows(self, table, is_internal, is_top, index):
+    def _node_rows(self, bottom, top, is_internal, is_top, index):
         """Rows of a node table (children or bounds) for internal nodes ``index`` of
-        either level."""
-        row = jnp.where(is_top, index + self.top_offset, index)
-        return gather_rows(table, jnp.where(is_internal, row, 0))
+        either level: one gather where the levels share a table, else one from each."""
+        if self.top_offset >= 0:
+            row = jnp.where(is_top, index + self.top_offset, index)
+            return gather_rows(bottom, jnp.where(is_internal, row, 0))
+        return jnp.where(is_top[..., None],
+                         gather_rows(top, jnp.where(is_internal & is_top, index, 0)),
+                         gather_rows(bottom, jnp.where(is_internal & ~is_top, index, 0)))
 
     def _walk(self, st: dict, acc, acc_state, lanes, local, triangle, child):
         node, stack, sp, queue, inst = st["node"], st["stack"], st["sp"], st["queue"], st["inst"]
@@ -500,7 +513,7 @@ class Instances(Accelerator):
         near0, near1 = st["near0"], st["near1"]
         hit0, hit1 = near0 < jnp.inf, near1 < jnp.inf
         index = node & _INDEX
-        kids = self._node_rows(self.node_children, is_internal, is_top, index)
+        kids = self._node_rows(self.node_children, self.top_children, is_internal, is_top, index)
         first_is_1 = hit1 & (~hit0 | (near1 < near0))
         first = jnp.where(first_is_1, kids[..., 1], kids[..., 0])
         second = jnp.where(first_is_1, kids[..., 0], kids[..., 1])
@@ -541,7 +554,7 @@ class Instances(Accelerator):
         is_internal = (node >= 0) & (node != NO_NODE)
         is_top = (node & TOP) != 0
         index = node & _INDEX
-        b = self._node_rows(self.node_bounds, is_internal, is_top, index)
+        b = self._node_rows(self.node_bounds, self.top_bounds, is_internal, is_top, index)
         tested = is_internal & (new_inst == inst) & (is_top != inside)
         near0 = child(ray, at, inside, [b[..., k] for k in range(6)], limit)
         near1 = child(ray, at, inside, [b[..., k] for k in range(6, 12)], limit)
