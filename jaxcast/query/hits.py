@@ -26,11 +26,13 @@ class Hits(NamedTuple):
       u, v: ``(N,)`` barycentrics of the hit, point ``= (1-u-v) v0 + u v1 + v v2``;
         0 for a miss.
       geom: ``(N,)`` int32 index of the hit mesh in the list the structure was built
-        from (0 for a single mesh); ``-1`` for a miss.
+        from (0 for a single mesh), or of the hit instance for
+        :class:`~jaxcast.Instances`; ``-1`` for a miss.
       row: ``(N,)`` int32 row of the triangle table (``accel.triangles``) of the
         structure that found the hit, in that structure's own order; ``-1`` for a
-        miss. :func:`hit_faces` reads the hit face's vertices by it; it means nothing
-        to another structure.
+        miss (for :class:`~jaxcast.Instances`, a code of the instance and the row in
+        its mesh's table). :func:`hit_faces` reads the hit face's vertices by it; it
+        means nothing to another structure.
     """
 
     t: jax.Array
