@@ -63,9 +63,8 @@ nav:
       - What a render costs: render-cost.md
       - For trimesh users: trimesh.md
       - For Open3D users: open3d.md
-      # Pages other branches add; each goes in the nav with its file:
       - Occupancy (contains): occupancy.md
-      # - Instances: instances.md
+      - Instances (moving scenes): instances.md
   - Examples: examples.md
   - Benchmarks:
       - Speed and the accuracy price list: benchmarks.md

@@ -89,3 +89,15 @@ def test_every_example_writes_under_the_ignored_output_folder():
         assert os.path.dirname(default) == output, name
     with open(os.path.join(EXAMPLES, os.pardir, ".gitignore")) as f:
         assert "examples/output/" in f.read().split()
+
+
+def test_moving_scene_example(tmp_path, capsys):
+    out = tmp_path / "moving"
+    assert _load("moving_scene").main(["--envs", "2", "--objects", "3", "--steps", "2",
+                                       "--size", "16", "--out", str(out)]) == 0
+    img = np.asarray(Image.open(out / "moving_scene.png"))
+    assert img.shape == (2 * 16, 2 * 16)  # two environments, first and last step
+    first, last = img[:16], img[16:]
+    assert (first > 0).any() and (last > 0).any()  # the cameras see objects
+    assert not np.array_equal(first, last)  # which moved between the steps
+    assert "environments" in capsys.readouterr().out
