@@ -1,5 +1,6 @@
 """Eager batches split over threads (one slice per core) give the answers of one call,
-for every query: the same triangles, features and decisions exactly, and the same
+for a ray query, a point query and containment (every query goes through the same split):
+the same triangles, features and decisions exactly, and the same
 distances and barycentrics to within rounding (XLA compiles programs of different batch
 sizes into different instruction sequences, which may round differently in the last
 bits)."""
@@ -19,10 +20,10 @@ ROWS = 3000
 
 
 def _queries(bvh, rays, points):
-    return dict(closest_hit=jc.closest_hit(bvh, rays), any_hit=jc.any_hit(bvh, rays),
-                all_hits=jc.all_hits(bvh, rays, max_hits=4),
-                closest_point=jc.closest_point(bvh, points),
-                signed_distance=jc.signed_distance(bvh, points),
+    # One query of each kind the split serves: rays with a tuple result, points (sorted
+    # into Morton order and scattered back inside the program), and containment (rays
+    # and a point query in one program, a pair of results).
+    return dict(closest_hit=jc.closest_hit(bvh, rays), closest_point=jc.closest_point(bvh, points),
                 containment=jc.containment(bvh, points))
 
 

@@ -51,20 +51,21 @@ def _square_cam():
 @pytest.fixture(scope="module")
 def square_gradients(square_scene):
     """d/dtheta sum(w * alpha) for translation along x and scale about the centre,
-    with and without edge samples, one compiled program over the keys."""
+    with and without edge samples: one compiled program over the keys gives both
+    motions' derivatives (the gradient with respect to both parameters at 0)."""
     cam = _square_cam()
 
-    def loss(theta, motion, key, edge_samples):
-        v = jnp.asarray(SQUARE)
-        v = v + theta * jnp.array([1.0, 0, 0]) if motion == "translate" else v * (1 + theta)
+    def loss(motion, key, edge_samples):
+        translate, scale = motion[0], motion[1]
+        v = jnp.asarray(SQUARE) * (1 + scale) + translate * jnp.array([1.0, 0, 0])
         out = jc.render(square_scene.refit(v), cam, spp=4, key=key, edge_samples=edge_samples)
         return jnp.sum(RAMP * out.alpha)
 
     out = {}
-    for motion in ("translate", "scale"):
-        for n in (0, 512):
-            grad = jax.jit(jax.vmap(jax.grad(lambda t, k: loss(t, motion, k, n)), in_axes=(None, 0)))
-            out[motion, n] = np.asarray(grad(0.0, _keys(KEYS)))
+    for n in (0, 512):
+        grad = jax.jit(jax.vmap(jax.grad(lambda m, k: loss(m, k, n)), in_axes=(None, 0)))
+        both = np.asarray(grad(jnp.zeros(2), _keys(KEYS)))
+        out["translate", n], out["scale", n] = both[:, 0], both[:, 1]
     return out
 
 
