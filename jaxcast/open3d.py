@@ -70,6 +70,7 @@ from ._shapes import batch_bucket, bucket
 from .accel import BVH
 from .geometry import Mesh
 from .rays import unchecked_rays
+from ._drop_in import installed_within
 
 __all__ = ["RaycastingScene", "Open3DRaycastingScene", "INVALID_ID", "install", "uninstall",
            "installed", "is_installed", "SMALLEST_CHUNK", "CHUNK", "HIT_BUCKETS"]
@@ -610,10 +611,5 @@ def uninstall() -> None:
 def installed() -> Iterator[None]:
     """``with installed(): ...``: :func:`install` inside the block; afterwards, Open3D's
     scene as it was before the block."""
-    was = is_installed()
-    install()
-    try:
+    with installed_within(install, uninstall, is_installed):
         yield
-    finally:
-        if not was:
-            uninstall()

@@ -77,6 +77,7 @@ from ._shapes import bucket
 from .accel import BVH
 from .geometry import Mesh, float_dtype
 from .rays import unchecked_rays
+from ._drop_in import installed_within
 
 __all__ = ["RayMeshIntersector", "install", "uninstall", "installed", "is_installed",
            "closest_point", "signed_distance", "SMALLEST_CHUNK", "CHUNK"]
@@ -418,13 +419,8 @@ def uninstall() -> None:
 def installed() -> Iterator[None]:
     """``with installed(): ...``: :func:`install` inside the block; afterwards, trimesh's
     choice as it was before the block."""
-    was = is_installed()
-    install()
-    try:
+    with installed_within(install, uninstall, is_installed):
         yield
-    finally:
-        if not was:
-            uninstall()
 
 
 def _closest(bvh, rays):
