@@ -22,7 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxcast as jc
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402,F401  (first: this checkout's jaxcast)
+import jaxcast as jc  # noqa: E402
 from jaxcast.geometry import default_scene_path
 from jaxcast.renderer.painter import rasterize_in_order, render_painter
 

@@ -1,16 +1,23 @@
-"""Helpers shared by the benchmarks: meshes, camera rays, timing, machine description."""
+"""Helpers shared by the benchmarks: meshes, camera rays, timing, machine description.
+
+Importing it puts this checkout first on ``sys.path``, so a benchmark measures the
+jaxcast beside it, not an installed one (import it before jaxcast).
+"""
 
 from __future__ import annotations
 
 import os
 import platform
 import statistics
+import sys
 import time
 from typing import Callable
 
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+if os.path.dirname(HERE) not in sys.path[:1]:
+    sys.path.insert(0, os.path.dirname(HERE))
 BUNNY = os.path.join(HERE, "data", "stanford-bunny.obj")
 RESULTS = os.path.join(HERE, "results")
 

@@ -29,11 +29,11 @@ import time
 import jax
 import numpy as np
 
-import jaxcast as jc
-from jaxcast.geometry import default_scene_path
-
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import BUNNY, machine  # noqa: E402
+from common import BUNNY, machine  # noqa: E402  (first: this checkout's jaxcast)
+
+import jaxcast as jc  # noqa: E402
+from jaxcast.geometry import default_scene_path  # noqa: E402
 
 
 def ground_under(mesh: jc.Mesh, scale: float = 3.0) -> jc.Mesh:

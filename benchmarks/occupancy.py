@@ -44,8 +44,8 @@ def main() -> None:
     import open3d as o3d
     import trimesh
 
+    from common import BUNNY, machine, median_time  # first: this checkout's jaxcast
     import jaxcast as jc
-    from common import BUNNY, machine, median_time
     from jaxcast.testing import load_trimesh, winding_number
 
     print(f"# {machine()}; {args.grid}^3 points over 1.4x each mesh's box; medians of {args.repeats} warm calls")

@@ -34,8 +34,8 @@ def main() -> None:
     import open3d as o3d
     import trimesh
 
+    from common import BUNNY, machine, median_time  # first: this checkout's jaxcast
     import jaxcast as jc
-    from common import BUNNY, machine, median_time
 
     tm = trimesh.load(BUNNY, process=False)
     mesh = jc.Mesh.from_trimesh(tm)

@@ -12,12 +12,15 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
 import trimesh
 
-from jaxcast.trimesh import RayMeshIntersector
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402,F401  (first: this checkout's jaxcast)
+from jaxcast.trimesh import RayMeshIntersector  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
