@@ -38,9 +38,13 @@ environment holds only its top tree (a step then gathers from both tables). Node
 (``TOP = 2**30``); a bottom leaf is the BVH's ``-1 - (row * 16 + count - 1)`` in the
 concatenated triangle table; the leaf of instance ``i`` is ``-1 - (TOP + i)``.
 
-Signed distances and containment are not offered for instances (the sign of a point
-needs its nearest instance's own closed mesh): they raise ``ValueError``; flatten the
-scene into a :class:`~jaxcast.BVH` for them.
+Signed distances take the sign from the nearest instance's own mesh: the feature
+pseudonormals are those of each shared mesh in object space (:meth:`row_vertex_ids`
+welds vertices within each mesh only), taken to world space by the cofactor matrix of
+the inverse transpose of the instance's linear part (:meth:`world_normals`; the
+outside stays outside under a reflection, which reverses the world winding). Containment
+(:func:`jaxcast.contains`) is of the union of the instances' solids, with crossings
+counted per instance (see :mod:`jaxcast.query.containment`).
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
-from ..geometry import Mesh, TriangleTable, float_dtype, is_concrete
+from ..geometry import Mesh, TriangleTable, float_dtype, is_concrete, welded_ids
 from .base import (Accelerator, BuildInfo, array_bytes, gather_rows, select_lanes,
                    triangle_distance)
 from .bvh import BVH, MAX_LEAF_SIZE
@@ -178,6 +182,8 @@ class Instances(Accelerator):
     top_offset: int = static_field()
     top_bounds: Any = None  # (T, 12) top child boxes (world) after move, else None
     top_children: Any = None  # (T, 2) top child codes after move, else None
+    # K+1 first bottom rows of each mesh (and the table's size): which rows weld together.
+    mesh_rows: tuple = static_field(default=())
 
     # --- building -------------------------------------------------------------------
     @classmethod
@@ -235,7 +241,8 @@ class Instances(Accelerator):
         bottom_stack = max(b.stack_size for b in bvhs)
         placeholder = cls(transforms=None, inverse=None, min_scale2=None, stack_size=0,
                           bottom_stack=bottom_stack, info=BuildInfo(0.0),
-                          bottom_nodes=int(bounds.shape[0]), top_offset=-1, **bottom)
+                          bottom_nodes=int(bounds.shape[0]), top_offset=-1,
+                          mesh_rows=tuple(int(r) for r in row_start), **bottom)
         moved = placeholder.move(jnp.asarray(np.asarray(transforms), dtype), _checked=True)
         # As built, both levels share one table: each traversal step gathers a node once.
         inst = replace(moved, node_bounds=jnp.concatenate([moved.node_bounds, moved.top_bounds]),
@@ -353,9 +360,29 @@ class Instances(Accelerator):
         return jnp.max(jnp.where(full, mag, 0))
 
     def row_vertex_ids(self) -> np.ndarray:
-        raise ValueError("accel: signed_distance and contains do not accept Instances (the "
-                         "sign needs each instance's own closed mesh); build a jc.BVH of the "
-                         "flattened scene for them")
+        """``(F, 3)`` vertex ids of the bottom rows, welded within each shared mesh only
+        (two meshes' vertices at one object-space position stay apart)."""
+        coords = self.triangles.coords
+        if not is_concrete(coords):
+            raise ValueError("accel: Instances with traced bottom triangles (an Instances "
+                             "passed into jit as an argument) have no known vertex sharing; "
+                             "close over the built Instances and move it inside jit instead")
+        coords = np.asarray(coords)
+        ids, offset = [], 0
+        for r0, r1 in zip(self.mesh_rows[:-1], self.mesh_rows[1:]):
+            part = welded_ids(coords[r0:r1]) + offset if r1 > r0 else np.zeros((0, 3), np.int64)
+            offset = int(part.max()) + 1 if part.size else offset
+            ids.append(part)
+        return np.concatenate(ids).astype(np.int32)
+
+    def world_normals(self, inst: jax.Array, normals: jax.Array) -> jax.Array:
+        """``(N, 3)`` object-space normals ``normals`` of instances ``inst`` ``(N,)`` in
+        world space: ``A^-T n``, not renormalised (only the side is read). A direction
+        ``d`` with ``n . d > 0`` maps to ``A d`` with ``A^-T n . A d > 0``: the outside
+        of a mesh stays its instance's outside, reflected or not (where the world
+        winding, and so the flattened face's normal, turns inward). No gradient."""
+        lin_inv = jax.lax.stop_gradient(gather_rows(self.inverse, inst)).reshape(-1, 3, 4)[..., :3]
+        return jnp.einsum("kji,kj->ki", lin_inv.astype(normals.dtype), normals)
 
     @property
     def nbytes(self) -> int:

@@ -18,7 +18,8 @@ from .accumulators import KNearestAccumulator, coordinate_scale
 from .casting import all_hits_of, count_hits
 from .._checks import check_int
 from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
-from .proximity import WithNormals, signed_distance_of, with_normals
+from ..accel.instances import Instances
+from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive
 from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, solid_cells
 
@@ -95,6 +96,56 @@ def _ray_votes(wrapped: WithNormals, points: jax.Array, max_hits: int, kernel: s
 
 
 _ray_votes_jit = jax.jit(_ray_votes, static_argnames=("max_hits", "kernel", "pool_size"))
+
+
+def _instance_ray_votes(wrapped: WithNormals, points: jax.Array, max_hits: int, kernel: str,
+                        pool_size: int):
+    """``(inside, undecided)`` in the union of :class:`~jaxcast.Instances`' solids: the
+    three rays' crossings are counted per instance (a ray votes inside when some
+    instance's count is odd), and within the near-surface tolerance of an instance that
+    instance's side is the nearest feature's (its signed distance) while the others'
+    still come from the rays."""
+    accel, normals = wrapped.accel, wrapped.normals
+    dtype = jnp.result_type(points.dtype, accel.triangles.coords.dtype)
+    points = jax.lax.stop_gradient(points).astype(dtype)
+    n, r = points.shape[0], CONTAINS_DIRECTIONS.shape[0]
+    eps = float(np.finfo(dtype).eps)
+    on_tol, own = _tolerance(accel, points)
+    sd, nearest = signed_distance_and_geom(accel, normals, points, on_tol, pool_size)
+    near = sd < jnp.inf
+    rays = unchecked_rays(jnp.tile(points, (r, 1)),
+                          jnp.repeat(jnp.asarray(_unit_directions(), dtype), n, axis=0),
+                          tmin=-jnp.tile(on_tol, r))
+    hits = all_hits_of(accel, rays, max_hits, kernel, pool_size)
+    t = hits.t.reshape(r, n, max_hits)
+    found = hits.hit.reshape(r, n, max_hits)
+    geom = hits.geom.reshape(r, n, max_hits)
+    tol = on_tol[None, :, None]
+    # The near instance is decided by its signed distance, not by its crossings.
+    counted = found & (t > tol) & ~(near[None, :, None] & (geom == nearest[None, :, None]))
+    on_surface = jnp.any(found & (jnp.abs(t) <= tol) & ~near[None, :, None], axis=(0, 2))
+    same = (geom[..., :, None] == geom[..., None, :]) & counted[..., None, :]
+    odd_here = counted & (jnp.sum(same, axis=-1) % 2 == 1)  # (r, n, slots)
+    saturated = jnp.sum(found, axis=-1) >= max_hits
+    odd = jnp.any(odd_here, axis=-1) & ~saturated
+    even = ~jnp.any(odd_here, axis=-1) & ~saturated
+    votes_in, votes_out = jnp.sum(odd, axis=0), jnp.sum(even, axis=0)
+    inside = on_surface | (votes_in > votes_out) | (near & (sd <= 2 * eps * own))
+    undecided = ~inside & (votes_in == votes_out)
+    return inside, undecided
+
+
+_instance_ray_votes_jit = jax.jit(_instance_ray_votes,
+                                  static_argnames=("max_hits", "kernel", "pool_size"))
+
+
+def _instance_containment(accel, points, dtype, max_hits, kernel, pool_size):
+    """:func:`containment` of :class:`~jaxcast.Instances` (no solid-cell table: its
+    counts would be parities of the whole scene, wrong where instances overlap)."""
+    if not isinstance(points, jax.core.Tracer):
+        points = jnp.asarray(points, dtype)
+    return dispatch(_instance_ray_votes_jit, with_normals(accel), points, max_hits=max_hits,
+                    kernel=kernel, pool_size=pool_size)
 
 
 def _unit_directions() -> np.ndarray:
@@ -354,6 +405,9 @@ def containment(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "w
     if n == 0:
         return Containment(jnp.zeros(shape, bool), jnp.zeros(shape, bool))
     dtype = jnp.result_type(float_dtype(points), accel.triangles.coords.dtype)
+    if isinstance(accel, Instances):
+        inside, undecided = _instance_containment(accel, points, dtype, max_hits, kernel, pool_size)
+        return unflatten(Containment(inside=inside, undecided=undecided), shape)
     wrapped = with_normals(accel)
     use_table = (n >= TABLE_MIN_POINTS) if table is None else bool(table)
     if (use_table and not is_traced(accel) and not isinstance(points, jax.core.Tracer)
@@ -418,6 +472,14 @@ def contains(accel: Any, points: Any, *, max_hits: int = 32, kernel: str = "wate
         ``jit`` with traced points or a traced (refit) accelerator, and for points
         sharded over several devices, there is no table: every point casts its three
         full rays.
+
+    For :class:`~jaxcast.Instances` the solid is the union of the instances' solids
+    (overlapping instances included; a reflected instance's inside is inside): each
+    ray's crossings are counted per instance and the ray votes inside when some
+    instance's count is odd; near the surface the nearest instance's side is its signed
+    distance's, the other instances' still their rays'. A point within the tolerance
+    of two instances' surfaces at once is decided by the nearer. No table is used
+    (``table`` is ignored): every point casts its three full rays.
 
     ``points`` outside ``jit`` must be finite ``(N, 3)`` (``ValueError`` naming
     ``points`` otherwise; ``table`` other than ``None``, ``True``, ``False`` raises a

@@ -25,6 +25,7 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass
+from ..accel.instances import Instances
 from ..accel.morton import morton30
 from ..geometry import float_dtype, is_concrete
 from ..rays import flat_points, unflatten
@@ -34,7 +35,7 @@ from .._shapes import pad_rows, pad_rows_with_last
 from .dispatch import dispatch, is_traced, kept_while_alive, traversal_view
 
 __all__ = ["ClosestPoint", "closest_point", "distance", "signed_distance", "feature_normals",
-           "signed_distance_of", "with_normals", "WithNormals"]
+           "signed_distance_of", "signed_distance_and_geom", "with_normals", "WithNormals"]
 
 
 class ClosestPoint(NamedTuple):
@@ -149,14 +150,30 @@ def signed_distance_of(accel, normals, points, max_distance, pool_size: int) -> 
     """:func:`signed_distance` inside a jitted program: ``accel`` a traversal view,
     ``normals`` its :func:`feature_normals`, ``points (N, 3)`` and ``max_distance (N,)``
     in the compute dtype."""
+    return signed_distance_and_geom(accel, normals, points, max_distance, pool_size)[0]
+
+
+def signed_distance_and_geom(accel, normals, points, max_distance, pool_size: int):
+    """``(signed distance, geom)`` as :func:`signed_distance_of`, with the ``geom`` of
+    the nearest face (``-1`` where nothing is within ``max_distance``)."""
     _, row = _nearest_rows(accel, points, max_distance, pool_size)
     e = _evaluate(accel, points, row)
-    n = jax.lax.stop_gradient(normals).astype(points.dtype)[e["safe"]].reshape(-1, kernels.FEATURE_COUNT, 3)
+    table = jax.lax.stop_gradient(normals).astype(points.dtype)
+    instances = isinstance(accel, Instances)
+    if instances:  # the normals are per row of the shared meshes, in object space
+        inst, bottom_row = accel.decode(e["safe"])
+        n = table[bottom_row]
+    else:
+        n = table[e["safe"]]
+    n = n.reshape(-1, kernels.FEATURE_COUNT, 3)
     pick = jnp.take_along_axis(n, e["feature"][:, None, None], axis=1)[:, 0]
+    if instances:
+        pick = accel.world_normals(inst, pick)
     # The sign from traversal's own q - p (relative to the point, exact to rounding).
     side = -jnp.sum(jax.lax.stop_gradient(e["r_found"]) * pick, axis=-1)
     sign = jnp.where(side < 0, -1, 1).astype(points.dtype)
-    return jnp.where(e["hit"], sign * e["d"], jnp.inf)
+    geom = accel.point_geom_prim(e["safe"])[0]
+    return jnp.where(e["hit"], sign * e["d"], jnp.inf), jnp.where(e["hit"], geom, -1)
 
 
 _signed_distance = jax.jit(_signed_distance_impl, static_argnames=("pool_size",))
