@@ -28,6 +28,7 @@ from .._checks import check_int
 from ..kernels import check_kernel
 from .._pytree import pytree_dataclass, replace, static_field
 from ..accel.bvh import BVH
+from ..accel.instances import Instances
 from ..geometry import Mesh, float_dtype, welded_ids
 from ..query.normals import corner_normals
 from .edges import EdgeShading, EdgeTable, crossing_pairs, edge_shading, edge_table
@@ -170,13 +171,29 @@ def _check_samples(ambient_occlusion: Any) -> int | None:
 
 
 @pytree_dataclass
+class NoEdgeTable:
+    """The edge table of an instanced scene: there is none. Reading it (what
+    ``render(..., edge_samples=N)`` does first) raises ``ValueError``."""
+
+    @property
+    def row_a(self):
+        raise ValueError("edge_samples must be 0 for a Scene built from jc.Instances: "
+                         "visibility-edge gradients need the scene's edge table, which "
+                         "instanced scenes do not build; render with edge_samples=0, or "
+                         "build the Scene from the flattened meshes")
+
+
+@pytree_dataclass
 class Scene:
     """Meshes with one material each, point lights and the effects to simulate.
 
     Args:
-      meshes: a :class:`jaxcast.Mesh` (or ``trimesh.Trimesh``) or a sequence of them.
+      meshes: a :class:`jaxcast.Mesh` (or ``trimesh.Trimesh``) or a sequence of them;
+        or a :class:`jaxcast.Instances` (an instanced scene, below).
       materials: one :class:`Material` per mesh; ``None`` gives every mesh a grey
-        Lambert material (albedo 0.8).
+        Lambert material (albedo 0.8). For :class:`~jaxcast.Instances`: one per
+        instance, or one per shared mesh (each instance then takes its mesh's; a
+        length equal to both counts is per instance).
       lights: :class:`PointLight` s (possibly none).
       ambient_occlusion: ``None`` (off) or the number of cosine-distributed AO rays per
         visible point; AO scales the ambient term.
@@ -208,6 +225,16 @@ class Scene:
     ``background``, ``ambient``,
     ``ao_distance``. Static: ``ambient_occlusion``, ``max_bounces``, ``ao_seed``,
     ``vertex_counts`` (vertices per mesh, for :meth:`refit`), ``kernel``.
+
+    An instanced scene (``meshes`` a :class:`~jaxcast.Instances`) traces the two-level
+    tree itself: ``bvh`` is the Instances, a hit's ``geom`` its instance and so its
+    material; :meth:`move` moves the instances (jittable, differentiable: gradients of
+    the interior terms reach the transforms). It renders primary hits, lights with
+    shadows, ambient occlusion and mirrors as a scene of the flattened meshes does (the
+    same images, to rounding), with flat shading (vertex normals of the shared meshes
+    are not used). Not offered: ``render(..., edge_samples > 0)`` (no edge table is
+    built: ``ValueError``), :meth:`refit` (``ValueError``: use :meth:`move`);
+    ``leaf_size`` is ignored (the Instances' trees are built already).
     """
 
     bvh: BVH
@@ -231,6 +258,10 @@ class Scene:
                  background: Any = DEFAULT_BACKGROUND, ambient: Any = None,
                  ao_distance: Any = None, max_bounces: int = 1, leaf_size: int = 4,
                  ao_seed: int = 0, kernel: str = "watertight"):
+        if isinstance(meshes, Instances):
+            self._init_instances(meshes, materials, lights, ambient_occlusion, background,
+                                 ambient, ao_distance, max_bounces, ao_seed, kernel)
+            return
         if isinstance(meshes, Mesh) or (hasattr(meshes, "vertices") and hasattr(meshes, "faces")):
             meshes = [meshes]
         meshes = [_as_mesh(i, m) for i, m in enumerate(meshes)]
@@ -282,6 +313,57 @@ class Scene:
         ).items():
             object.__setattr__(self, k, v)
 
+    def _init_instances(self, inst, materials, lights, ambient_occlusion, background, ambient,
+                        ao_distance, max_bounces, ao_seed, kernel):
+        """An instanced scene: ``bvh`` is the :class:`~jaxcast.Instances` itself (a hit's
+        ``geom`` is its instance), ``materials`` one per instance (per-mesh materials
+        are given each instance of their mesh), flat shading, no edge tables."""
+        mesh_index = np.asarray(inst.mesh_index)
+        num_meshes, m = int(inst.mesh_boxes.shape[0]), int(mesh_index.shape[0])
+        if materials is not None:
+            given = (materials,) if isinstance(materials, Material) else tuple(materials)
+            if len(given) == num_meshes and len(given) != m:
+                materials = [given[k] for k in mesh_index]
+            elif len(given) != m:
+                raise ValueError(
+                    f"materials must hold one Material per instance ({m}) or per mesh "
+                    f"({num_meshes}) of the Instances, got {len(given)}")
+        materials = _check_materials(materials, m)
+        samples = _check_samples(ambient_occlusion)
+        check_kernel(kernel)
+        background = _vector("background", background, 3)
+        if ambient is not None:
+            ambient = _vector("ambient", ambient, None)
+        if ao_distance is None:
+            lo, hi = (np.asarray(x) for x in inst._world_boxes(np.asarray(inst.transforms)[:, :3]))
+            diagonal = float(np.linalg.norm(hi.max(0) - lo.min(0)))
+            ao_distance = 0.25 * diagonal if diagonal > 0 else 1.0
+        ao_distance = _vector("ao_distance", ao_distance, None)
+        if not _traced(ao_distance) and float(ao_distance) <= 0:
+            raise ValueError(f"ao_distance must be > 0, got {float(ao_distance)!r}")
+        for k, v in dict(
+            bvh=inst, edges=NoEdgeTable(), edge_shading=None,
+            crossing_pairs=jnp.zeros((0, 2), jnp.int32), corner_normals=None,
+            materials=materials, lights=_check_lights(lights), background=background,
+            ambient=ambient, ao_distance=ao_distance, ambient_occlusion=samples,
+            max_bounces=int(check_int("max_bounces", max_bounces, 1)),
+            ao_seed=int(check_int("ao_seed", ao_seed, 0)), vertex_counts=(), kernel=kernel,
+        ).items():
+            object.__setattr__(self, k, v)
+
+    @property
+    def instanced(self) -> bool:
+        """The scene was built from :class:`~jaxcast.Instances`."""
+        return isinstance(self.bvh, Instances)
+
+    def move(self, transforms: Any) -> "Scene":
+        """An instanced scene with its instances at new object-to-world ``transforms``
+        ``(M, 4, 4)`` (:meth:`jaxcast.Instances.move`: jittable, differentiable)."""
+        if not self.instanced:
+            raise ValueError("move needs a Scene built from jc.Instances; move the vertices "
+                             "of a Scene of meshes with refit")
+        return replace(self, bvh=self.bvh.move(transforms))
+
     # --- variations that keep the tree ------------------------------------------------
     def replace(self, *, lights: Any = None, materials: Any = None, background: Any = None,
                 ambient: Any = None, ambient_occlusion: Any = "keep",
@@ -297,7 +379,7 @@ class Scene:
         if lights is not None:
             changes["lights"] = _check_lights(lights)
         if materials is not None:
-            changes["materials"] = _check_materials(materials, len(self.vertex_counts))
+            changes["materials"] = _check_materials(materials, len(self.materials))
         if background is not None:
             changes["background"] = _vector("background", background, 3)
         if ambient is not None:
@@ -316,6 +398,9 @@ class Scene:
         vertices (see :meth:`jaxcast.BVH.refit`). Smooth-shading normals
         (``corner_normals``) are kept as built.
         """
+        if self.instanced:
+            raise ValueError("refit does not accept an instanced Scene (its meshes are "
+                             "shared by the instances); move the instances with move")
         if isinstance(vertices, (list, tuple)):
             if len(vertices) != len(self.vertex_counts):
                 raise ValueError(
@@ -330,6 +415,8 @@ class Scene:
     # --- what the program will contain (static) ---------------------------------------
     @property
     def num_meshes(self) -> int:
+        if self.instanced:
+            return int(self.bvh.mesh_boxes.shape[0])
         return len(self.vertex_counts)
 
     @property
