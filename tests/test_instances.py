@@ -15,7 +15,7 @@ import trimesh
 import jaxcast as jc
 from conftest import N_RAYS, assert_closest_hits_match, float32_ambiguity
 from jaxcast.testing import all_hits_reference, closest_point as reference_closest_point
-from jaxcast.testing import closest_point_triangles, random_rays
+from jaxcast.testing import closest_point_triangles, random_rays, winding_number
 
 
 def random_transforms(rng, n: int, spread: float = 4.0) -> np.ndarray:
@@ -169,9 +169,10 @@ def test_move_under_jit_and_vmap_matches_building_each_environment(scene):
 
 
 def test_gradients_with_respect_to_a_transform_match_finite_differences(scene):
-    """d(sum of t)/d(transforms) and d(sum of distances)/d(transforms) through move,
-    against central differences in float64 on the flattened scene (the hit faces and
-    nearest faces fixed)."""
+    """d(sum of t + 3 sum of signed distances)/d(transforms) through move, against
+    central differences in float64 on the flattened scene (the hit faces, nearest faces
+    and signs fixed); w.r.t. the points, the signed distance's gradient is the sign
+    times the unit vector from the closest point. One program computes both."""
     rays = jc.Rays(scene.o[:256], scene.d[:256])
     points = np.random.default_rng(3).uniform(-3, 3, (64, 3)).astype(np.float32)
     T0 = jnp.asarray(scene.transforms, jnp.float32)
@@ -179,14 +180,19 @@ def test_gradients_with_respect_to_a_transform_match_finite_differences(scene):
     geom, prim = np.asarray(base.geom), np.asarray(base.prim)
     near = jc.closest_point(scene.inst, points)
 
-    def loss(T):
+    def loss(T, p):  # t and signed distances apart by a weight, so that both are checked
         inst = scene.inst.move(T)
         h = jc.closest_hit(inst, rays)
-        d = jc.distance(inst, points)
-        return jnp.sum(jnp.where(h.hit, h.t, 0)), jnp.sum(d)
+        sd = jc.signed_distance(inst, p)
+        return jnp.sum(jnp.where(h.hit, h.t, 0)) + 3 * jnp.sum(sd), sd
 
-    g_t = jax.grad(lambda T: loss(T)[0])(T0)
-    g_d = jax.grad(lambda T: loss(T)[1])(T0)
+    (g, g_p), sd = jax.grad(loss, argnums=(0, 1), has_aux=True)(T0, jnp.asarray(points))
+    sign = np.sign(np.asarray(sd))
+    assert (sign < 0).any() and (sign > 0).any()
+    np.testing.assert_allclose(np.abs(np.asarray(sd)), np.asarray(near.distance), rtol=1e-6)
+    g_p = g_p / 3
+    unit = (points - np.asarray(near.point)) / np.asarray(near.distance)[:, None]
+    np.testing.assert_allclose(np.asarray(g_p), sign[:, None] * unit, atol=1e-4)
 
     def flat_values(T):
         v, f, first = flattened(scene.meshes, scene.mesh_index, T)
@@ -196,10 +202,10 @@ def test_gradients_with_respect_to_a_transform_match_finite_differences(scene):
         d = np.asarray(scene.d[:256], np.float64)[hit]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         t = np.sum(n * (tri[:, 0] - o), 1) / np.sum(n * d, 1)
-        # Each point's distance to its own nearest face.
+        # Each point's signed distance to its own nearest face.
         tri = v[f[first[np.asarray(near.geom)] + np.asarray(near.prim)]]
         q = closest_point_triangles(points.astype(np.float64), tri[:, 0], tri[:, 1], tri[:, 2])
-        return t.sum(), np.linalg.norm(q - points, axis=1).sum()
+        return t.sum(), np.sum(sign * np.linalg.norm(q - points, axis=1))
 
     rng = np.random.default_rng(4)
     h = 1e-4
@@ -208,10 +214,9 @@ def test_gradients_with_respect_to_a_transform_match_finite_differences(scene):
         plus, minus = scene.transforms.copy(), scene.transforms.copy()
         plus[i, r, c] += h
         minus[i, r, c] -= h
-        fd_t = (flat_values(plus)[0] - flat_values(minus)[0]) / (2 * h)
-        np.testing.assert_allclose(float(g_t[i, r, c]), fd_t, rtol=2e-3, atol=2e-3)
-        fd_d = (flat_values(plus)[1] - flat_values(minus)[1]) / (2 * h)
-        np.testing.assert_allclose(float(g_d[i, r, c]), fd_d, rtol=2e-3, atol=2e-3)
+        (t_plus, d_plus), (t_minus, d_minus) = flat_values(plus), flat_values(minus)
+        fd = (t_plus - t_minus + 3 * (d_plus - d_minus)) / (2 * h)
+        np.testing.assert_allclose(float(g[i, r, c]), fd, rtol=2e-3, atol=2e-3)
 
 
 def test_bad_transforms_and_indices_raise_naming_the_argument(scene):
@@ -233,8 +238,6 @@ def test_bad_transforms_and_indices_raise_naming_the_argument(scene):
         jc.Instances.build(meshes, -idx, T)
     with pytest.raises(ValueError, match="meshes"):
         jc.Instances.build([meshes[0], "box"], idx, T)
-    with pytest.raises(ValueError, match="Instances"):  # the sign needs one closed mesh
-        jc.signed_distance(scene.inst, np.zeros((1, 3)))
 
 
 def test_bvh_of_a_list_of_meshes_builds_inside_jit(scene):
@@ -256,3 +259,96 @@ def test_bvh_of_a_list_of_meshes_builds_inside_jit(scene):
     assert np.array_equal(np.asarray(geom), np.asarray(ref.geom))
     assert np.array_equal(np.asarray(prim), np.asarray(ref.prim))
     assert (np.asarray(ref.geom) >= 0).any()
+
+
+def instance_windings(scene, points) -> np.ndarray:
+    """``(M, N)`` float64 winding number of each instance's flattened mesh at the points
+    (+-1 inside: a reflected instance's flattened faces wind the other way)."""
+    return np.stack([winding_number(*flattened(scene.meshes, scene.mesh_index[i:i + 1],
+                                               scene.transforms[i:i + 1])[:2], points)
+                     for i in range(len(scene.mesh_index))])
+
+
+def test_signed_distance_and_contains_match_winding_numbers_of_the_flattened_scene(scene):
+    """The sign of signed_distance is the inside of the nearest instance's own solid
+    (reflected instances included) by the float64 winding number of that instance's
+    flattened mesh, and its magnitude the distance; contains is the union of the
+    instances' solids (some points lie in two overlapping instances), and points
+    within the near-surface tolerance get the nearest instance's side."""
+    rng = np.random.default_rng(13)
+    lo, hi = scene.v.min(0), scene.v.max(0)
+    points = rng.uniform(lo - 1, hi + 1, (N_RAYS, 3)).astype(np.float32)
+    # A quarter of the points just off the surface, on either side.
+    cp = np.asarray(jc.closest_point(scene.inst, points).point)[:N_RAYS // 4]
+    off = rng.choice([-1e-3, 1e-3], N_RAYS // 4)[:, None] * rng.normal(size=(N_RAYS // 4, 3))
+    points[:N_RAYS // 4] = cp + off.astype(np.float32)
+    windings = np.abs(instance_windings(scene, points.astype(np.float64))) > 0.5
+    reflected = np.linalg.det(scene.transforms[:, :3, :3]) < 0
+    sd = np.asarray(jc.signed_distance(scene.inst, points))
+    near = jc.closest_point(scene.inst, points)
+    geom = np.asarray(near.geom)
+    np.testing.assert_allclose(np.abs(sd), np.asarray(near.distance), rtol=1e-6)
+    own = windings[geom, np.arange(N_RAYS)]
+    assert own[reflected[geom]].sum() > 5 and own[~reflected[geom]].sum() > 5
+    assert np.array_equal(sd < 0, own)
+
+    # Containment casts three rays a point: on 256 of them, every point inside some
+    # instance (the near-surface ones among them) and the rest outside.
+    union = np.any(windings, axis=0)
+    pick = np.argsort(~union, kind="stable")[:N_RAYS // 4]
+    assert np.sum(windings[:, pick].sum(axis=0) > 1) > 3  # overlapping instances are tested
+    found = jc.containment(scene.inst, points[pick])
+    assert np.array_equal(np.asarray(found.inside), union[pick])
+    assert 0 < union[pick].sum() < pick.size
+    assert not np.asarray(found.undecided).any()
+
+
+def test_lidar_scan_matches_the_flattened_scene(scene):
+    """jc.scan over Instances: ranges (instance and face) as the float64 brute force over
+    the flattened scene on every beam float32 decides alike, intensities
+    |cos(incidence)| / range^2 with the flattened faces' normals."""
+    lidar = jc.Lidar.spinning(position=(0.3, -0.2, 0.1), elevations_deg=np.linspace(-40, 40, 8),
+                              azimuth_count=N_RAYS // 8, max_range=20.0)
+    got = jc.scan(scene.inst, lidar)
+    rays = lidar.rays()
+    o, d = np.asarray(rays.origins, np.float64), np.asarray(rays.directions, np.float64)
+    flat = SimpleNamespace(prim=global_prim(got.hits, scene.first), t=np.asarray(got.hits.t))
+    clear, t_ref, p_ref = assert_closest_hits_match(flat, scene.v, scene.f, o, d,
+                                                    coord_scale=float(np.abs(scene.v).max()))
+    hit = clear & (p_ref >= 0)
+    assert hit.mean() > 0.3
+    length = np.linalg.norm(d, axis=1)
+    rng_ref = t_ref * length
+    np.testing.assert_allclose(np.asarray(got.range)[hit], rng_ref[hit], rtol=1e-5)
+    assert np.all(~np.isfinite(np.asarray(got.range)[clear & (p_ref < 0)]))
+    tri = scene.v[scene.f[p_ref[hit]]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    cos = np.abs(np.sum(n * d[hit], 1)) / (np.linalg.norm(n, axis=1) * length[hit])
+    np.testing.assert_allclose(np.asarray(got.intensity)[hit], cos / rng_ref[hit] ** 2,
+                               rtol=1e-4, atol=1e-7)
+
+
+def test_render_of_an_instanced_scene_equals_the_flattened_scene(scene):
+    """jc.render of a Scene of Instances (per-mesh materials, a shadowing light) equals
+    the render of the Scene of the flattened meshes (one material per instance), to
+    rounding; edge samples raise, naming edge_samples."""
+    palette = [jc.Material((0.9, 0.2, 0.2)), jc.Material((0.2, 0.9, 0.2)), jc.Material((0.3, 0.3, 0.9))]
+    light = jc.PointLight((4.0, 6.0, 5.0), 60.0, shadows=True)
+    instanced = jc.Scene(scene.inst, palette, lights=[light])
+    parts = []
+    for i in range(len(scene.mesh_index)):
+        v, f, _ = flattened(scene.meshes, scene.mesh_index[i:i + 1], scene.transforms[i:i + 1])
+        parts.append(jc.Mesh(v.astype(np.float32), f))
+    flat = jc.Scene(parts, [palette[k] for k in scene.mesh_index], lights=[light],
+                    ao_distance=instanced.ao_distance)
+    cam = jc.Camera.look_at((7.0, 5.0, 8.0), (0.0, 0.0, 0.0), width=32, height=32)
+    a, b = jc.render(instanced, cam), jc.render(flat, cam)
+    same = np.asarray(jnp.isfinite(a.depth) == jnp.isfinite(b.depth))
+    assert np.asarray(jnp.isfinite(a.depth)).mean() > 0.2
+    assert same.mean() > 0.99
+    close = np.all(np.abs(np.asarray(a.image) - np.asarray(b.image)) <= 1e-4, axis=-1)
+    assert close.mean() > 0.99
+    with pytest.raises(ValueError, match="edge_samples"):
+        jc.render(instanced, cam, key=jax.random.key(0), edge_samples=16)
+    with pytest.raises(ValueError, match="materials"):
+        jc.Scene(scene.inst, palette[:2])

@@ -330,6 +330,16 @@ def signed_distance(accel: Any, points: Any, max_distance: Any = jnp.inf, *,
     surface. Differentiable in ``points`` and, via ``refit``, in vertices like
     :func:`distance` (the sign is piecewise constant). Arguments as in
     :func:`closest_point`.
+
+    For :class:`~jaxcast.Instances`: the distance to the nearest instance, signed by
+    that instance's own mesh (its object-space pseudonormals taken to world space by
+    the inverse transpose of the instance's linear part; a reflected instance's inside
+    is negative). Exact for faces under any affine map and for edges and vertices
+    under rotations, uniform scales and reflections; under non-uniform scales and
+    shears a point nearest a sharp edge or vertex may get the other sign. Where
+    instances overlap the sign is the nearest instance's, not the union's (use
+    :func:`jaxcast.contains` for the union). Gradients reach the points and, through
+    :meth:`~jaxcast.Instances.move`, the transforms.
     """
     pool_size, points, max_distance, dtype, shape = _check_point_query(accel, points, max_distance,
                                                                        pool_size)
