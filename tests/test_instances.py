@@ -328,6 +328,7 @@ def test_lidar_scan_matches_the_flattened_scene(scene):
                                rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.slow  # two scenes' render programs: ~4 s of compiling
 def test_render_of_an_instanced_scene_equals_the_flattened_scene(scene):
     """jc.render of a Scene of Instances (per-mesh materials, a shadowing light) equals
     the render of the Scene of the flattened meshes (one material per instance), to
@@ -346,8 +347,9 @@ def test_render_of_an_instanced_scene_equals_the_flattened_scene(scene):
     same = np.asarray(jnp.isfinite(a.depth) == jnp.isfinite(b.depth))
     assert np.asarray(jnp.isfinite(a.depth)).mean() > 0.2
     assert same.mean() > 0.99
-    close = np.all(np.abs(np.asarray(a.image) - np.asarray(b.image)) <= 1e-4, axis=-1)
-    assert close.mean() > 0.99
+    # Silhouette pixels may flip by rounding (object- vs world-space triangles); every
+    # other pixel, shadows included, is the same colour.
+    np.testing.assert_allclose(np.asarray(a.image)[same], np.asarray(b.image)[same], atol=1e-4)
     with pytest.raises(ValueError, match="edge_samples"):
         jc.render(instanced, cam, key=jax.random.key(0), edge_samples=16)
     with pytest.raises(ValueError, match="materials"):
