@@ -575,7 +575,9 @@ def _multi(bvh, rays, k: int):
 
 
 def _closest_point(bvh, points):
-    return tuple(query.closest_point(bvh, points))
+    # One mesh in the scene's BVH: prim is the face in the concatenation (see _ids).
+    found = query.closest_point(bvh, points)
+    return found.point, found.distance, found.prim, found.u, found.v
 
 
 # --- putting this scene in Open3D's place ---------------------------------------------
