@@ -20,7 +20,8 @@ from .._checks import check_int
 from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from .proximity import WithNormals, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive
-from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, solid_cells
+from .._shapes import batch_bucket, pad_rows_with_last
+from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, segment_plan, solid_cells, table_votes
 
 __all__ = ["contains", "containment", "Containment", "CONTAINS_DIRECTIONS", "TABLE_MIN_POINTS"]
 
@@ -170,157 +171,131 @@ def _nearest_side(wrapped: WithNormals, points, pool_size: int):
 _nearest_side_jit = jax.jit(_nearest_side, static_argnames=("pool_size",))
 
 
-def _first_known(cells: SolidCells, points: np.ndarray, j: int, known):
-    """``(far, flat, in_grid)``: the first step ``m h`` (``m = 1 .. MAX_STEPS``) from
-    each point along direction ``j`` that lands in a cell where ``known(flat)`` holds,
-    or beyond the grid; ``far = inf`` where none does. All steps at once."""
-    direction = _unit_directions()[j]
-    steps = np.arange(1, MAX_STEPS + 1) * cells.size
-    samples = points[:, None, :] + steps[None, :, None] * direction
-    flat, in_grid = cells.cell_of(samples.reshape(-1, 3))
-    flat, in_grid = flat.reshape(-1, MAX_STEPS), in_grid.reshape(-1, MAX_STEPS)
-    good = ~in_grid | known(flat)
-    first = np.argmax(good, axis=1)
-    pick = np.arange(points.shape[0])
-    found = good[pick, first]
-    far = np.where(found, steps[first], np.inf)
-    return far, np.where(found, flat[pick, first], 0), in_grid[pick, first] & found
-
-
-def _one_segment(cells: SolidCells, points: np.ndarray, limit: int, j: int):
-    """``(ok, far, base)``: for each point, the segment along direction ``j`` to
-    the first cell (``m = 1 .. MAX_STEPS`` cells on) whose counts in every direction
-    are known and below ``limit`` (or beyond the grid: all 0). Its crossings plus
-    ``base[:, k]`` are then the crossings of ray ``k``: for every direction at once,
-    where the segment crosses no shadow (``ok``; always for a mesh without boundary
-    edges). ``ok`` is False where no such cell is within reach."""
-    r = CONTAINS_DIRECTIONS.shape[0]
-    counts = cells.counts.reshape(r, -1)
-    far, flat, in_grid = _first_known(
-        cells, points, j, lambda f: np.all((counts[:, f] >= 0) & (counts[:, f] < limit), axis=0))
-    ok = np.isfinite(far)
-    base = np.where(in_grid[:, None], counts[:, flat].T, 0).astype(np.int64)
-    check = np.flatnonzero(ok)
-    if cells.shadowed is not None and check.size:  # samples every quarter cell along it
-        reach = far[check]
-        quarter = np.arange(int(round(4 * reach.max() / cells.size)) + 1) * cells.size / 4
-        t = np.minimum(quarter[None, :], reach[:, None])
-        samples = points[check][:, None, :] + t[:, :, None] * _unit_directions()[j]
-        sflat, sin = cells.cell_of(samples.reshape(-1, 3))
-        ok[check] = ~np.any((sin & cells.shadowed.reshape(-1)[sflat]).reshape(t.shape), axis=1)
-    return ok, far, base
-
-
-def _steps_to_known(cells: SolidCells, points: np.ndarray, j: int, limit: int):
-    """``(far, base)`` for ray ``j`` of each point: the first step ``m h`` (``m = 1 ..
-    MAX_STEPS``) along the direction that lands in a cell of known count below
-    ``limit``, or leaves the grid (count 0), and that count; ``far = inf`` and count 0
-    (a full ray) where none does."""
-    counts = cells.counts[j].reshape(-1)
-    far, flat, in_grid = _first_known(cells, points, j, lambda f: (counts[f] >= 0) & (counts[f] < limit))
-    return far, np.where(in_grid, counts[flat], 0).astype(np.int64)
-
-
 def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, kernel: str,
                pool_size: int) -> Containment:
     """Eager containment by the table (module :mod:`jaxcast.query.solid_cells`) of host
     points ``values`` (in the compute dtype): each of a point's three votes is read
     from its cell where the cell's count for that direction is known (and below
-    ``max_hits // 2``). A point missing votes casts one short segment to a cell known
-    in every direction, which gives all three where it crosses no shadow; else the
-    missing votes are cast one direction at a time (short segments to known cells,
-    full rays where none is near), only as many as the majority needs. Points whose
-    rays fill their slots take three full rays."""
+    ``max_hits // 2``), in one program over all points. A point missing votes casts
+    one short segment to a cell known in every direction, which gives all three where
+    it crosses no shadow; else the missing votes are cast one direction at a time
+    (short segments to known cells, full rays where none is near), only as many as
+    the majority needs. Points whose rays fill their slots take three full rays.
+
+    Which segments a point may need is known before any is cast (a point with a
+    shadow-free segment gets all its votes from it), so every segment is cast in one
+    batch, beside the nearest-feature side of every point that casts; the rounds
+    then take their results in order, and a segment a point did not need is unused."""
     n, r = values.shape[0], CONTAINS_DIRECTIONS.shape[0]
     dirs = _unit_directions()
     limit = max_hits // 2
-    inside = np.zeros(n, bool)
+    dtype = values.dtype
+    shape = tuple(int(x) for x in cells.shape)
+    origin, size = cells.origin.astype(dtype), dtype.type(cells.size)
+    size_n = batch_bucket(n)
+    points = jnp.asarray(values)
+    inside, missing = table_votes(pad_rows_with_last(points, size_n), cells.counts, origin, size,
+                                  limit, shape)
+    inside = np.array(inside[:n])
+    rows = np.flatnonzero(np.asarray(missing)[:n])
     undecided = np.zeros(n, bool)
-    # Points beyond the grid are outside the mesh's box: outside. (A box test in the
-    # points' own precision first; the grid is two cells wider than the box.)
-    lo, hi = cells.origin, cells.origin + cells.shape * cells.size
-    rows = np.flatnonzero(np.all((values >= lo.astype(values.dtype)) & (values <= hi.astype(values.dtype)), axis=1))
-    host = values[rows].astype(np.float64)
-    flat, in_grid = cells.cell_of(host)
-    rows, host, flat = rows[in_grid], host[in_grid], flat[in_grid]
-    count = cells.counts.reshape(r, -1)[:, flat].astype(np.int64)
-    free = (count >= 0) & (count < limit)
-    odd = (count % 2 == 1)
-    votes_in = np.sum(free & odd, axis=0)
-    inside[rows] = 2 * votes_in > r  # every vote free: the majority; others below
-    missing = np.flatnonzero(~np.all(free, axis=0))
-    if missing.size == 0:
+    if rows.size == 0:
         return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
     # From here on only the points missing votes (``m`` of them).
-    rows, host, free = rows[missing], host[missing], free[:, missing]
-    votes_in = votes_in[missing]
-    votes_out = np.sum(free & ~odd[:, missing], axis=0)
-    m = missing.size
+    m = rows.size
+    host = values[rows]
+    size_m = batch_bucket(m)
+    steps = (np.arange(1, MAX_STEPS + 1) * cells.size).astype(dtype)
+    plan = segment_plan(pad_rows_with_last(jnp.asarray(host), size_m), jnp.asarray(dirs, dtype), steps,
+                        cells.counts, cells.shadowed, origin, size, limit, shape)
+    count, one, one_far, one_base, own_far, own_base = (
+        np.asarray(x)[:, :m] for x in plan)
+    free = (count >= 0) & (count < limit)
+    odd = count % 2 == 1
+    votes_in = np.sum(free & odd, axis=0)
+    votes_out = np.sum(free & ~odd, axis=0)
+    # The first direction whose segment crosses no shadow.
+    ok = one.any(axis=0)
+    first = np.argmax(one, axis=0)
+    sel = np.flatnonzero(ok)
+    far = one_far[first[sel], sel]
+    base = one_base[first[sel], sel].astype(np.int64)
+    # Short of a majority without such a segment: casts its missing directions.
+    pending = np.flatnonzero(~ok & (2 * np.maximum(votes_in, votes_out) <= r))
+    seg_far = np.where(free[:, pending], np.inf, own_far[:, pending].astype(np.float64))
+    seg_base = np.where(free[:, pending], 0, own_base[:, pending]).astype(np.int64)
+    # Full rays (no known cell near) are cast only when a round needs them.
+    spec_k, spec_p = np.nonzero(~free[:, pending] & np.isfinite(seg_far))
+    slots = min(SEGMENT_HITS, max_hits)
+    origins = np.concatenate([host[sel], host[pending[spec_p]]])
+    directions = np.concatenate([dirs[first[sel]], dirs[spec_k]]).astype(dtype)
+    lengths = np.concatenate([far, seg_far[spec_k, spec_p]]).astype(dtype)
+    casting = np.concatenate([sel, pending])
+    got = dispatch(_segment_crossings_jit, wrapped, (origins, directions, lengths),
+                   slots=slots, kernel=kernel, pool_size=pool_size) if origins.size else None
+    sides = dispatch(_nearest_side_jit, wrapped, host[casting], pool_size=pool_size) if casting.size else None
+    crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)
     cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
     on_surface = np.zeros(m, bool)
     retry = np.zeros(m, bool)
-    slots = min(SEGMENT_HITS, max_hits)
-    dtype = values.dtype
-
-    def crossings_of(sel, direction, far):
-        got = dispatch(_segment_crossings_jit, wrapped,
-                       (values[rows[sel]], direction.astype(dtype), far.astype(dtype)),
-                       slots=slots, kernel=kernel, pool_size=pool_size)
-        crossings, full, hit_surface = (np.array(x) for x in got)
-        retry[sel] |= full
-        cast[sel] = True
-        on_surface[sel] |= hit_surface
-        return crossings, full
-
-    direction = np.zeros(m, np.int64)
-    far = np.full(m, np.inf)
-    base = np.zeros((m, r), np.int64)
-    ok = np.zeros(m, bool)
-    for j in range(r):  # the first direction whose segment crosses no shadow
-        todo = np.flatnonzero(~ok)
-        if todo.size == 0:
-            break
-        got_ok, got_far, got_base = _one_segment(cells, host[todo], limit, j)
-        hit = todo[got_ok]
-        direction[hit], far[hit], base[hit], ok[hit] = j, got_far[got_ok], got_base[got_ok], True
-    sel = np.flatnonzero(ok)
+    if got is not None:
+        crossings, full, hit_surface = (np.asarray(x) for x in got)
     if sel.size:
-        crossings, full = crossings_of(sel, dirs[direction[sel]], far[sel])
-        total = crossings[:, None] + base[sel]
-        valid = ~full[:, None] & (total < limit)
+        c, f = crossings[:sel.size], full[:sel.size]
+        retry[sel] |= f
+        cast[sel] = True
+        on_surface[sel] |= hit_surface[:sel.size]
+        total = c[:, None] + base
+        valid = ~f[:, None] & (total < limit)
         votes_in[sel] = np.sum(valid & (total % 2 == 1), axis=1)
         votes_out[sel] = np.sum(valid & (total % 2 == 0), axis=1)
         retry[sel] |= ~np.all(valid, axis=1)
         free[:, sel] = True
-    pending = np.flatnonzero((2 * np.maximum(votes_in, votes_out) <= r) & ~retry)
-    seg_far = np.full((r, pending.size), np.inf)
-    seg_base = np.zeros((r, pending.size), np.int64)
-    for k in range(r):
-        mine = np.flatnonzero(~free[k, pending])
-        seg_far[k, mine], seg_base[k, mine] = _steps_to_known(cells, host[pending[mine]], k, limit)
-    for _ in range(r):
-        # Short of a majority: cast one missing direction of each such point, a short
-        # segment before a full ray.
-        open_ = (2 * np.maximum(votes_in[pending], votes_out[pending]) <= r) & ~retry[pending]
-        open_ &= ~np.all(free[:, pending], axis=0)
-        if not open_.any():
-            break
-        at = np.flatnonzero(open_)
-        need = pending[at]
-        j = np.argmin(np.where(free[:, need], np.inf, np.nan_to_num(seg_far[:, at], posinf=1e300)), axis=0)
-        free[j, need] = True
-        crossings, full = crossings_of(need, dirs[j], seg_far[j, at])
-        crossings = crossings + seg_base[j, at]
-        full |= crossings >= limit
-        votes_in[need] += ~full & (crossings % 2 == 1)
-        votes_out[need] += ~full & (crossings % 2 == 0)
-        retry[need] |= full
+    if pending.size:
+        # The segments of pending point ``p`` along direction ``k``: row ``slot[k, p]``.
+        slot = np.full((r, pending.size), -1, np.int64)
+        slot[spec_k, spec_p] = sel.size + np.arange(spec_k.size)
+
+        def open_all(points):
+            return ((2 * np.maximum(votes_in[points], votes_out[points]) <= r) & ~retry[points]
+                    & ~np.all(free[:, points], axis=0))
+
+        for _ in range(r):
+            # Short of a majority: one missing direction of each such point, a short
+            # segment before a full ray.
+            open_ = open_all(pending)
+            if not open_.any():
+                break
+            at = np.flatnonzero(open_)
+            need = pending[at]
+            j = np.argmin(np.where(free[:, need], np.inf, np.nan_to_num(seg_far[:, at], posinf=1e300)), axis=0)
+            row = slot[j, at]
+            if np.any(row < 0):
+                # The full rays of every point still open, at once.
+                late_k, late_p = np.nonzero((slot < 0) & ~free[:, pending] & open_all(pending))
+                more = (np.asarray(x) for x in dispatch(
+                    _segment_crossings_jit, wrapped,
+                    (host[pending[late_p]], dirs[late_k].astype(dtype), seg_far[late_k, late_p].astype(dtype)),
+                    slots=slots, kernel=kernel, pool_size=pool_size))
+                slot[late_k, late_p] = crossings.size + np.arange(late_k.size)
+                crossings, full, hit_surface = (np.concatenate([a, b]) for a, b in
+                                                zip((crossings, full, hit_surface), more))
+                row = slot[j, at]
+            free[j, need] = True
+            f = full[row]
+            retry[need] |= f
+            cast[need] = True
+            on_surface[need] |= hit_surface[row]
+            c = crossings[row] + seg_base[j, at]
+            f = f | (c >= limit)
+            votes_in[need] += ~f & (c % 2 == 1)
+            votes_out[need] += ~f & (c % 2 == 0)
+            retry[need] |= f
     decided = on_surface | (votes_in > votes_out)
-    near_sel = np.flatnonzero(cast & ~retry)
-    if near_sel.size:
-        near, side = (np.asarray(x) for x in dispatch(_nearest_side_jit, wrapped, values[rows[near_sel]],
-                                                      pool_size=pool_size))
-        decided[near_sel] = np.where(near, side, decided[near_sel])
+    if sides is not None:
+        near, side = (np.asarray(x) for x in sides)
+        use = cast[casting] & ~retry[casting]
+        decided[casting[use]] = np.where(near[use], side[use], decided[casting[use]])
     inside[rows] = decided
     full_rows = rows[retry]
     if full_rows.size:

@@ -23,11 +23,15 @@ the box and crosses nothing more.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["SolidCells", "solid_cells", "GRID_CELLS", "MAX_STEPS", "SEGMENT_HITS"]
+__all__ = ["SolidCells", "solid_cells", "table_votes", "segment_plan", "GRID_CELLS", "MAX_STEPS",
+           "SEGMENT_HITS"]
 
 # Cells along the longest side of the mesh's box: twice the square root of the
 # triangle count (surface cells then number about a few per triangle), within these
@@ -54,19 +58,20 @@ class SolidCells(NamedTuple):
       origin: ``(3,)`` float64 corner of cell ``(0, 0, 0)``.
       size: the cells' side ``h``.
       shape: ``(3,)`` cells per axis.
-      counts: ``(D, X, Y, Z)`` int8: crossings of the ray along direction ``k`` from
-        the cell's centre (capped at 127); ``-1`` where the cell is not clear for that
-        direction or its chain is unknown.
-      shadowed: ``(X, Y, Z)`` bool, the shadows of every direction grown by one more
-        cell (a segment whose samples avoid it crosses no shadow); ``None`` for a mesh
-        without boundary edges.
+      counts: ``(D, X * Y * Z)`` int8, by flat cell index: crossings of the ray along
+        direction ``k`` from the cell's centre (capped at 127); ``-1`` where the cell is not clear for that
+        direction or its chain is unknown. On the default device, as ``shadowed``.
+      shadowed: ``(ceil(X Y Z / 8),)`` uint8, the bits (little-endian, by flat cell
+        index) of the shadows of every direction grown by one more cell (a segment
+        whose samples avoid it crosses no shadow); ``None`` for a mesh without
+        boundary edges.
     """
 
     origin: np.ndarray
     size: float
     shape: np.ndarray
-    counts: np.ndarray
-    shadowed: np.ndarray | None
+    counts: jax.Array
+    shadowed: jax.Array | None
 
     def cell_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(flat index, in grid)`` of the cells of ``points`` ``(N, 3)``."""
@@ -74,6 +79,13 @@ class SolidCells(NamedTuple):
         inside = np.all((ijk >= 0) & (ijk < self.shape), axis=1)
         flat = (ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]
         return np.where(inside, flat, 0), inside
+
+    def is_shadowed(self, flat: np.ndarray) -> np.ndarray:
+        """Whether the cells of flat indices ``flat`` are shadowed (all False without
+        boundary edges)."""
+        if self.shadowed is None:
+            return np.zeros(np.shape(flat), bool)
+        return (np.asarray(self.shadowed)[flat >> 3] >> (flat & 7)) & 1 == 1
 
 
 def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndarray) -> np.ndarray:
@@ -295,5 +307,83 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
         start += r.size
         cast_count[r] = np.where(part >= SEGMENT_HITS, -1, part)
         counts[k] = _chain_counts(clear, steps, succ, cast_count).reshape(tuple(shape))
-    return SolidCells(origin=origin, size=h, shape=shape, counts=counts,
-                      shadowed=None if shadowed is None else _grown(shadowed))
+    # Queries read the table on the device.
+    counts = jax.device_put(counts.reshape(len(directions), -1))
+    if shadowed is not None:
+        shadowed = jax.device_put(np.packbits(_grown(shadowed).reshape(-1), bitorder="little"))
+    return SolidCells(origin=origin, size=h, shape=shape, counts=counts, shadowed=shadowed)
+
+
+# Queries on the device: one program over every point, one over the few points the
+# table leaves to segments (padded to a size bucket by the caller).
+
+def _cells_of(points, origin, size, shape):
+    """``(flat, in_grid)`` of ``points`` ``(..., 3)`` (their dtype), as
+    :meth:`SolidCells.cell_of`."""
+    grid = jnp.asarray(shape, jnp.int32)
+    ijk = jnp.floor((points - origin) / size)
+    in_grid = jnp.all((ijk >= 0) & (ijk < grid), axis=-1)
+    ijk = jnp.clip(ijk, 0, grid - 1).astype(jnp.int32)
+    flat = (ijk[..., 0] * shape[1] + ijk[..., 1]) * shape[2] + ijk[..., 2]
+    return jnp.where(in_grid, flat, 0), in_grid
+
+
+@partial(jax.jit, static_argnames=("shape",))
+def table_votes(points, counts, origin, size, limit, shape):
+    """``(inside, missing)`` ``(N,)`` of ``points`` ``(N, 3)`` from the table: the
+    majority of the votes read from their cells' counts ``(D, cells)`` (known and
+    below ``limit``), and whether some vote is missing. Points beyond the grid are
+    outside, missing nothing."""
+    flat, in_grid = _cells_of(points, origin, size, shape)
+    count = counts[:, flat].astype(jnp.int32)
+    free = (count >= 0) & (count < limit)
+    votes_in = jnp.sum(free & (count % 2 == 1), axis=0)
+    inside = in_grid & (2 * votes_in > counts.shape[0])
+    return inside, in_grid & ~jnp.all(free, axis=0)
+
+
+@partial(jax.jit, static_argnames=("shape",))
+def segment_plan(points, directions, steps, counts, shadowed, origin, size, limit, shape):
+    """Short segments from ``points`` ``(M, 3)`` along each of ``directions`` ``(D, 3)``,
+    to cells ``steps`` ``(S,)`` (``h, 2h, .., S h``) on. Returns ``own (D, M)``, the
+    counts of the points' own cells, and for every direction ``j``:
+
+    - ``one (D, M) bool, one_far (D, M), one_base (D, M, D)``: the first landing cell
+      known (below ``limit``) in every direction, or beyond the grid (counts 0), and
+      its counts; ``one`` where there is one and the segment's samples (every quarter
+      cell) meet no ``shadowed`` cell (packed bits, or ``None``);
+    - ``own_far (D, M), own_base (D, M)``: the first landing cell known in direction
+      ``j`` (or beyond the grid), and that count; ``inf`` and 0 where none.
+    """
+    pick = jnp.arange(points.shape[0])
+    own = counts[:, _cells_of(points, origin, size, shape)[0]].astype(jnp.int32)
+
+    def first(good, flat, in_grid):
+        at = jnp.argmax(good, axis=1)
+        found = good[pick, at]
+        return (jnp.where(found, steps[at], jnp.inf), flat[pick, at],
+                in_grid[pick, at] & found)
+
+    one, one_far, one_base, own_far, own_base = [], [], [], [], []
+    for j in range(directions.shape[0]):
+        samples = points[:, None, :] + steps[None, :, None] * directions[j]
+        flat, in_grid = _cells_of(samples, origin, size, shape)
+        c = counts[:, flat].astype(jnp.int32)
+        known = (c >= 0) & (c < limit)
+        far, at, land = first(~in_grid | jnp.all(known, axis=0), flat, in_grid)
+        ok = jnp.isfinite(far)
+        if shadowed is not None:
+            reach = jnp.where(ok, far, 0)
+            quarter = jnp.arange(4 * steps.shape[0] + 1, dtype=points.dtype) * (size / 4)
+            t = jnp.minimum(quarter[None, :], reach[:, None])
+            sflat, sin = _cells_of(points[:, None, :] + t[:, :, None] * directions[j], origin, size, shape)
+            hit = sin & ((shadowed[sflat >> 3] >> (sflat & 7).astype(jnp.uint8)) & 1 == 1)
+            ok &= ~jnp.any(hit, axis=1)
+        one.append(ok)
+        one_far.append(far)
+        one_base.append(jnp.where(land[:, None], counts[:, at].T.astype(jnp.int32), 0))
+        far, at, land = first(~in_grid | known[j], flat, in_grid)
+        own_far.append(far)
+        own_base.append(jnp.where(land, counts[j, at].astype(jnp.int32), 0))
+    return (own, jnp.stack(one), jnp.stack(one_far), jnp.stack(one_base), jnp.stack(own_far),
+            jnp.stack(own_base))
