@@ -61,7 +61,7 @@ def test_table_cavity_is_outside_and_far_points_are_free():
     cells = containment_module._solid_cells_of(bvh, "watertight")
     assert cells.shadowed is None  # closed: no boundary edges, no shadows
     flat, in_grid = cells.cell_of(points)
-    known = np.all(cells.counts.reshape(3, -1)[:, flat] >= 0, axis=0)
+    known = np.all(np.asarray(cells.counts)[flat] >= 0, axis=1)
     assert known[in_grid].mean() > 0.7  # most points need no ray at all
 
 

@@ -58,8 +58,9 @@ class SolidCells(NamedTuple):
       origin: ``(3,)`` float64 corner of cell ``(0, 0, 0)``.
       size: the cells' side ``h``.
       shape: ``(3,)`` cells per axis.
-      counts: ``(D, X * Y * Z)`` int8, by flat cell index: crossings of the ray along
-        direction ``k`` from the cell's centre (capped at 127); ``-1`` where the cell is not clear for that
+      counts: ``(X * Y * Z, D)`` int8, by flat cell index (a cell's counts side by
+        side: one memory access): crossings of the ray along direction ``k`` from the
+        cell's centre (capped at 127); ``-1`` where the cell is not clear for that
         direction or its chain is unknown. On the default device, as ``shadowed``.
       shadowed: ``(ceil(X Y Z / 8),)`` uint8, the bits (little-endian, by flat cell
         index) of the shadows of every direction grown by one more cell (a segment
@@ -308,7 +309,7 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
         cast_count[r] = np.where(part >= SEGMENT_HITS, -1, part)
         counts[k] = _chain_counts(clear, steps, succ, cast_count).reshape(tuple(shape))
     # Queries read the table on the device.
-    counts = jax.device_put(counts.reshape(len(directions), -1))
+    counts = jax.device_put(np.ascontiguousarray(counts.reshape(len(directions), -1).T))
     if shadowed is not None:
         shadowed = jax.device_put(np.packbits(_grown(shadowed).reshape(-1), bitorder="little"))
     return SolidCells(origin=origin, size=h, shape=shape, counts=counts, shadowed=shadowed)
@@ -331,15 +332,15 @@ def _cells_of(points, origin, size, shape):
 @partial(jax.jit, static_argnames=("shape",))
 def table_votes(points, counts, origin, size, limit, shape):
     """``(inside, missing)`` ``(N,)`` of ``points`` ``(N, 3)`` from the table: the
-    majority of the votes read from their cells' counts ``(D, cells)`` (known and
+    majority of the votes read from their cells' counts ``(cells, D)`` (known and
     below ``limit``), and whether some vote is missing. Points beyond the grid are
     outside, missing nothing."""
     flat, in_grid = _cells_of(points, origin, size, shape)
-    count = counts[:, flat].astype(jnp.int32)
+    count = counts[flat].astype(jnp.int32)
     free = (count >= 0) & (count < limit)
-    votes_in = jnp.sum(free & (count % 2 == 1), axis=0)
-    inside = in_grid & (2 * votes_in > counts.shape[0])
-    return inside, in_grid & ~jnp.all(free, axis=0)
+    votes_in = jnp.sum(free & (count % 2 == 1), axis=1)
+    inside = in_grid & (2 * votes_in > counts.shape[1])
+    return inside, in_grid & ~jnp.all(free, axis=1)
 
 
 @partial(jax.jit, static_argnames=("shape",))
@@ -356,7 +357,7 @@ def segment_plan(points, directions, steps, counts, shadowed, origin, size, limi
       ``j`` (or beyond the grid), and that count; ``inf`` and 0 where none.
     """
     pick = jnp.arange(points.shape[0])
-    own = counts[:, _cells_of(points, origin, size, shape)[0]].astype(jnp.int32)
+    own = counts[_cells_of(points, origin, size, shape)[0]].T.astype(jnp.int32)
 
     def first(good, flat, in_grid):
         at = jnp.argmax(good, axis=1)
@@ -368,9 +369,9 @@ def segment_plan(points, directions, steps, counts, shadowed, origin, size, limi
     for j in range(directions.shape[0]):
         samples = points[:, None, :] + steps[None, :, None] * directions[j]
         flat, in_grid = _cells_of(samples, origin, size, shape)
-        c = counts[:, flat].astype(jnp.int32)
+        c = counts[flat].astype(jnp.int32)
         known = (c >= 0) & (c < limit)
-        far, at, land = first(~in_grid | jnp.all(known, axis=0), flat, in_grid)
+        far, at, land = first(~in_grid | jnp.all(known, axis=-1), flat, in_grid)
         ok = jnp.isfinite(far)
         if shadowed is not None:
             reach = jnp.where(ok, far, 0)
@@ -381,9 +382,9 @@ def segment_plan(points, directions, steps, counts, shadowed, origin, size, limi
             ok &= ~jnp.any(hit, axis=1)
         one.append(ok)
         one_far.append(far)
-        one_base.append(jnp.where(land[:, None], counts[:, at].T.astype(jnp.int32), 0))
-        far, at, land = first(~in_grid | known[j], flat, in_grid)
+        one_base.append(jnp.where(land[:, None], counts[at].astype(jnp.int32), 0))
+        far, at, land = first(~in_grid | known[..., j], flat, in_grid)
         own_far.append(far)
-        own_base.append(jnp.where(land, counts[j, at].astype(jnp.int32), 0))
+        own_base.append(jnp.where(land, counts[at, j].astype(jnp.int32), 0))
     return (own, jnp.stack(one), jnp.stack(one_far), jnp.stack(one_base), jnp.stack(own_far),
             jnp.stack(own_base))
