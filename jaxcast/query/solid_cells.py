@@ -52,7 +52,8 @@ MARGIN = 0.05
 
 
 class SolidCells(NamedTuple):
-    """Per-cell crossing counts of the containment rays (host arrays).
+    """Per-cell crossing counts of the containment rays: the grid's geometry on the host,
+    the tables on the default device.
 
     Attributes:
       origin: ``(3,)`` float64 corner of cell ``(0, 0, 0)``.
