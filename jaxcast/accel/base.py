@@ -21,7 +21,6 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace
-from .._checks import check_choice, check_int
 from ..geometry import Mesh, TriangleTable, as_one_mesh, is_concrete, not_a_mesh_hint, welded_ids
 
 if TYPE_CHECKING:  # the protocol lives with the queries, which import this module

@@ -58,7 +58,7 @@ import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
-from ..geometry import Mesh, TriangleTable, float_dtype, is_concrete, welded_ids
+from ..geometry import Mesh, TriangleTable, is_concrete, welded_ids
 from .base import (Accelerator, BuildInfo, array_bytes, gather_rows, select_lanes,
                    triangle_distance)
 from .bvh import BVH, MAX_LEAF_SIZE
