@@ -275,6 +275,13 @@ def test_queries_keep_the_batch_shape(fandisk_bvh, fandisk_rays):
         assert value.shape == (32, 32), name
         np.testing.assert_array_equal(np.asarray(value).reshape(-1), getattr(want, name), err_msg=name)
     np.testing.assert_array_equal(np.asarray(image.at(got.t)).reshape(-1, 3), flat.at(want.t))
+    # Secondary rays keep the image's shape: the same rays as spawned from the flat batch.
+    light = np.broadcast_to(np.float32([0.3, 1.0, 0.2]), (32, 32, 3))
+    spawned = jc.spawn(image, got, light, fandisk_bvh, tmax=np.full((32, 32), 2.0))
+    spawned_flat = jc.spawn(flat, want, light.reshape(-1, 3), fandisk_bvh, tmax=2.0)
+    assert spawned.shape == (32, 32)
+    for a, b in zip(jax.tree_util.tree_leaves(spawned), jax.tree_util.tree_leaves(spawned_flat)):
+        np.testing.assert_array_equal(np.asarray(a).reshape(np.shape(b)), b)
     points = o.reshape(4, 8, 32, 3)
     want, got = jc.closest_point(fandisk_bvh, o), jc.closest_point(fandisk_bvh, points)
     assert got.point.shape == (4, 8, 32, 3) and got.distance.shape == (4, 8, 32)

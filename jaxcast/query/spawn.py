@@ -61,7 +61,7 @@ import numpy as np
 from ..accel.base import is_accelerator
 from ..geometry import face_normal, unit_normal
 from .hits import Hits, hit_faces
-from ..rays import EMPTY_TMAX, EMPTY_TMIN, Rays, unchecked_rays
+from ..rays import EMPTY_TMAX, EMPTY_TMIN, Rays, flat_rays, unchecked_rays, unflatten
 
 __all__ = ["spawn", "SPAWN_ULPS"]
 
@@ -77,36 +77,37 @@ def _check(rays: Any, hits: Any, directions: Any, accel: Any, tmax: Any):
         raise ValueError(f"rays must be a jaxcast.Rays, got {type(rays).__name__}")
     if not isinstance(hits, Hits):
         raise ValueError(f"hits must be a jaxcast.Hits (from closest_hit), got {type(hits).__name__}")
-    n = rays.count
+    batch = rays.shape
     for name, field in hits._asdict().items():
         shape = tuple(field.shape)
-        if shape != (n,):
+        if shape != batch:
             raise ValueError(
-                f"hits.{name} must have shape ({n},) like the rays (one closest hit per ray; "
+                f"hits.{name} must have shape {batch} like the rays (one closest hit per ray; "
                 f"for all_hits, spawn per slot), got {shape}")
     if not isinstance(directions, (np.ndarray, jax.Array)):
         directions = np.asarray(directions)
-    if tuple(directions.shape) != (n, 3):
-        raise ValueError(f"directions must have shape ({n}, 3), got {tuple(directions.shape)}")
+    if tuple(directions.shape) != batch + (3,):
+        raise ValueError(f"directions must have shape {batch + (3,)}, got {tuple(directions.shape)}")
     if not isinstance(directions, jax.core.Tracer):
         d = np.asarray(directions)
         if not np.issubdtype(d.dtype, np.number):
             raise ValueError(f"directions must be numeric, got dtype {d.dtype}")
         if not isinstance(hits.prim, jax.core.Tracer):
             hit = np.asarray(hits.prim) >= 0
-            bad = hit & ~(np.isfinite(d).all(axis=1) & np.any(d != 0, axis=1))
+            bad = hit & ~(np.isfinite(d).all(axis=-1) & np.any(d != 0, axis=-1))
             if bad.any():
+                first = np.unravel_index(int(np.flatnonzero(bad)[0]), batch)
                 raise ValueError(
                     f"directions must be finite and non-zero where a ray hit: {int(bad.sum())} "
-                    f"rows are not (first: row {int(np.flatnonzero(bad)[0])})")
+                    f"rows are not (first: row {first[0] if len(batch) == 1 else first})")
     if accel is not None and not is_accelerator(accel):
         raise ValueError(
             f"accel must be a jaxcast accelerator (BVH, BruteForce, ...) or None, got "
             f"{type(accel).__name__}")
     if not isinstance(tmax, (np.ndarray, jax.Array)):
         tmax = np.asarray(tmax)
-    if tmax.ndim > 1 or (tmax.ndim == 1 and tmax.shape[0] not in (1, n)):
-        raise ValueError(f"tmax must be a scalar or have shape ({n},), got {tuple(tmax.shape)}")
+    if tmax.size != 1 and tuple(tmax.shape) != batch:
+        raise ValueError(f"tmax must be a scalar or have shape {batch}, got {tuple(tmax.shape)}")
     if not isinstance(tmax, jax.core.Tracer) and np.isnan(np.asarray(tmax)).any():
         raise ValueError("tmax must not be NaN")
     return directions, tmax
@@ -201,20 +202,21 @@ def spawn(rays: Rays, hits: Hits, directions: Any, accel: Any = None, *,
     never hit the triangle they leave.
 
     Args:
-      rays: the :class:`~jaxcast.Rays` ``(N)`` that produced ``hits``.
-      hits: their closest hits, :class:`~jaxcast.Hits` with ``(N,)`` fields (from
+      rays: the :class:`~jaxcast.Rays` ``(...)`` that produced ``hits`` (any batch
+        shape: ``(N,)``, an image's ``(H, W)``).
+      hits: their closest hits, :class:`~jaxcast.Hits` with ``(...)`` fields (from
         :func:`jaxcast.closest_hit`; for :func:`jaxcast.all_hits` call once per slot).
-      directions: ``(N, 3)`` directions of the new rays (any non-zero length, kept as
+      directions: ``(..., 3)`` directions of the new rays (any non-zero length, kept as
         given). The origin moves to the side of the surface ``directions`` points to:
         towards the light for shadow rays, into the surface for transmission.
       accel: the accelerator ``hits`` came from. Given, the hit point is recomputed from
         the triangle's vertices and the offset follows the geometric normal (robust);
         ``None`` selects the weaker fallback (see the module docstring).
-      tmax: scalar or ``(N,)`` end of the new rays (e.g. ``1 - 1e-3`` for a shadow ray
+      tmax: scalar or ``(...)`` end of the new rays (e.g. ``1 - 1e-3`` for a shadow ray
         whose direction is ``light - hit point``), ``inf`` by default.
 
     Returns:
-      :class:`~jaxcast.Rays` ``(N)``: origins ``(N, 3)`` off the surface, directions
+      :class:`~jaxcast.Rays` ``(...)``: origins ``(..., 3)`` off the surface, directions
       ``directions``, ``tmin = 0``, ``tmax`` as given. Rays whose ``hits`` entry is a
       miss come back *empty*: origin unchanged, ``tmin = 1 > tmax = 0``; every query
       reports them as misses, so a batch keeps its shape.
@@ -232,4 +234,9 @@ def spawn(rays: Rays, hits: Hits, directions: Any, accel: Any = None, *,
     directions, tmax = _check(rays, hits, directions, accel, tmax)
     if rays.count == 0:
         return rays
-    return _spawn_jit(accel, rays, hits, jnp.asarray(directions), jnp.asarray(tmax))
+    flat, batch = flat_rays(rays)
+    directions = jnp.asarray(directions).reshape(-1, 3)
+    tmax = jnp.asarray(tmax)
+    tmax = tmax.reshape(-1) if tmax.size > 1 else tmax.reshape(())
+    hits = Hits(*(f.reshape(-1) for f in hits))
+    return unflatten(_spawn_jit(accel, flat, hits, directions, tmax), batch)
