@@ -86,6 +86,8 @@ class Accelerator:
       distance's pseudonormals).
     * :meth:`refit` (structures that cannot refit raise), :attr:`nbytes`,
       :attr:`stats`.
+    * :meth:`batched_pool`: how ``vmap`` over a stack of copies of the structure runs
+      one lane pool (by default it cannot: each copy then gets its own pool).
 
     An intermediate base class that leaves methods to its subclasses is declared
     ``class Cells(Accelerator, abstract=True)``.
@@ -211,6 +213,19 @@ class Accelerator:
     def refit(self, vertices: Any) -> "Accelerator":
         """The same structure over moved vertices ``(V, 3)``; jittable, differentiable."""
         raise NotImplementedError(f"{type(self).__name__} cannot be refit; build it again")
+
+    def batched_pool(self, copies: int, batched: Any, rows: int) -> "Accelerator | None":
+        """One structure that traverses ``copies`` stacked copies of this one in a single
+        lane pool, or ``None`` where it cannot (the default).
+
+        Called under ``jax.vmap`` of a ray query (see :func:`jaxcast.query.driver.trace`)
+        with this structure's leaves batched: those that ``batched`` (the same pytree of
+        bools) marks have a leading axis ``copies``. The queue then holds ``rows`` rays
+        per copy, copy after copy; the returned structure defines
+        ``lanes_of_rows(lanes, ids)``, which hands its traversal the lanes of queue rows
+        ``ids`` together with the copy each belongs to.
+        """
+        return None
 
     def point_traversal(self) -> "PointTraversal":
         """The point traversal behind the ray traversal's method names, so the driver

@@ -49,6 +49,7 @@ counted per instance (see :mod:`jaxcast.query.containment`).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -399,6 +400,49 @@ class Instances(Accelerator):
         return (f"Instances(instances={self.num_instances}, meshes={self.mesh_boxes.shape[0]}, "
                 f"bottom_triangles={self.triangles.size})")
 
+    # --- vmap over environments: one lane pool -------------------------------------------
+    def batched_pool(self, copies: int, batched: Any, rows: int) -> "Instances | None":
+        """Under ``vmap`` over ``copies`` environments (moved instances: each its own
+        transforms and top tree, the bottom trees shared), one structure over all of
+        them: the environments' top trees side by side in one table (node codes and
+        instance indices offset per environment), whose lanes each start at their own
+        environment's top root. ``None`` where the bottom trees themselves are batched
+        or the top tree shares the bottom table (an :class:`Instances` from
+        :meth:`build`, not :meth:`move`, stacked), which vmap then batches as usual.
+        """
+        bottom_batched = (batched.triangles, batched.node_bounds, batched.node_children,
+                          batched.first, batched.mesh_boxes)
+        if self.top_offset >= 0 or any(jax.tree_util.tree_leaves(bottom_batched)):
+            return None
+
+        def stacked(name):
+            x = getattr(self, name)
+            if not getattr(batched, name):
+                x = jnp.broadcast_to(x, (copies,) + x.shape)
+            return x.reshape((-1,) + x.shape[2:])
+
+        top_nodes, count = self.top_children.shape[-2], self.inverse.shape[-2]
+        copy = jnp.arange(copies, dtype=jnp.int32)[:, None, None]
+        children = self.top_children
+        if not batched.top_children:
+            children = jnp.broadcast_to(children, (copies,) + children.shape)
+        # Internal top nodes TOP | n move by the top rows before their copy, instance
+        # leaves -1 - (TOP + i) by the instances before it.
+        children = jnp.where(children >= 0, children + copy * top_nodes, children - copy * count)
+        envs, rays, env_top = self._pool_layout(rows, top_nodes)
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(Instances)}
+        fields.update({name: stacked(name) for name in (
+            "top_bounds", "transforms", "inverse", "min_scale2", "mesh_index", "root",
+            "code_base")})
+        fields["top_children"] = children.reshape(-1, 2)
+        return _PooledInstances(**fields, pool_envs=copies * envs, pool_rays=rays,
+                                pool_top=env_top)
+
+    def _pool_layout(self, rows: int, top_nodes: int) -> tuple[int, int, int]:
+        """``(environments, rays per environment, top rows per environment)`` of one
+        copy whose queue holds ``rows`` rays and whose top table ``top_nodes`` rows."""
+        return 1, rows, top_nodes
+
     # --- traversal ----------------------------------------------------------------------
     # Per-lane state: as the BVH's (see BVH._walk), plus ``inst``: the instance whose
     # object space the walk is in (-1: world space, the top tree). The triangles in the
@@ -587,6 +631,54 @@ class Instances(Accelerator):
         near1 = child(ray, at, inside, [b[..., k] for k in range(6, 12)], limit)
         return dict(node=node, inst=new_inst, near0=near0, near1=near1, tested=tested,
                     stack=stack, sp=sp, queue=queue, tri_t=tri_t, tri_code=tri_code), acc_state
+
+
+@pytree_dataclass
+class _EnvRayLanes(kernels.RayLanes):
+    """Ray lanes that also know their environment (an index into the pooled copies)."""
+
+    env: jax.Array
+
+
+_RAY_LANE_FIELDS = tuple(f.name for f in dataclasses.fields(kernels.RayLanes))
+
+
+def _ray_lanes_only(lanes: _EnvRayLanes) -> kernels.RayLanes:
+    return kernels.RayLanes(**{name: getattr(lanes, name) for name in _RAY_LANE_FIELDS})
+
+
+@pytree_dataclass
+class _PooledInstances(Instances):
+    """The instances of ``pool_envs`` environments traversed as one structure (see
+    :meth:`Instances.batched_pool`): ``pool_envs`` top trees of ``pool_top`` rows each,
+    side by side in ``top_bounds`` / ``top_children``, over the instances of every
+    environment in order; queue rows ``pool_rays`` per environment, environment after
+    environment. Only the ray traversal is defined for it (the driver pools no other
+    query); hits report the row codes of the ray's own environment."""
+
+    pool_envs: int = static_field(default=1)
+    pool_rays: int = static_field(default=1)
+    pool_top: int = static_field(default=1)
+
+    def _pool_layout(self, rows: int, top_nodes: int) -> tuple[int, int, int]:
+        return self.pool_envs, self.pool_rays, self.pool_top
+
+    def lanes_of_rows(self, lanes: kernels.RayLanes, ids: jax.Array) -> _EnvRayLanes:
+        env = jnp.minimum(ids // self.pool_rays, self.pool_envs - 1).astype(jnp.int32)
+        return _EnvRayLanes(**{name: getattr(lanes, name) for name in _RAY_LANE_FIELDS}, env=env)
+
+    def _top_root(self, lanes: _EnvRayLanes) -> jax.Array:
+        return TOP | (lanes.env * self.pool_top)
+
+    def traversal_init(self, lanes: _EnvRayLanes) -> dict:
+        return dict(super().traversal_init(lanes), node=self._top_root(lanes))
+
+    def traversal_restart(self, st: dict, mask: jax.Array, lanes: _EnvRayLanes) -> dict:
+        st = super().traversal_restart(st, mask, lanes)
+        return dict(st, node=jnp.where(mask, self._top_root(lanes), st["node"]))
+
+    def traversal_step(self, st: dict, lanes: _EnvRayLanes, acc, acc_state, kernel: str):
+        return super().traversal_step(st, _ray_lanes_only(lanes), acc, acc_state, kernel)
 
 
 def _top_tree(lo: jax.Array, hi: jax.Array) -> BVH:

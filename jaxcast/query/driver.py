@@ -6,6 +6,13 @@ A query is an accumulator (what to keep of what a lane meets, see
 ``while_loop`` over a fixed pool of ``pool_size`` lanes that are refilled from the
 queue as they finish (every :data:`STEPS_PER_REFILL` steps), so a slow ray holds up
 only its lane.
+
+Under ``jax.vmap``, a closest-hit or any-hit query of an accelerator that defines
+:meth:`~jaxcast.accel.base.Accelerator.batched_pool` (:class:`jaxcast.Instances`) is
+one lane pool over the rays of every batch element, not one pool per element run in
+lockstep (which would loop until the slowest element finishes, each iteration a
+batched gather): the batch axis joins the ray queue, each ray traversing its own
+element's copy of the structure (see :func:`trace`).
 """
 
 from __future__ import annotations
@@ -19,8 +26,9 @@ import numpy as np
 
 from .. import kernels
 from .._checks import check_int
-from ..accel.base import is_accelerator, select_lanes
+from ..accel.base import Accelerator, is_accelerator, select_lanes
 from ..rays import EMPTY_TMAX, EMPTY_TMIN, Rays
+from .accumulators import AnyAccumulator, ClosestAccumulator
 
 __all__ = ["DEFAULT_POOL_SIZE", "STEPS_PER_REFILL", "trace", "ray_table", "check_query"]
 
@@ -113,6 +121,18 @@ def _prefix_sum(x: jax.Array, block: int = 32) -> jax.Array:
     return (within + before[:, None]).reshape(-1)[:p]
 
 
+def _pool_lanes(table: jax.Array, ids: jax.Array, accel: Any, lanes_for):
+    """The lanes for rows ``ids``, as the accelerator's traversal takes them: a pooled
+    structure (see :func:`trace`) also tells each lane which copy its ray belongs to."""
+    lanes = lanes_for(table, ids)
+    with_ids = getattr(accel, "lanes_of_rows", None)
+    return lanes if with_ids is None else with_ids(lanes, ids)
+
+
+# Accumulators without arrays of their own: a query of these may pool a batch.
+_POOLABLE = (ClosestAccumulator, AnyAccumulator)
+
+
 def trace(accel: Any, table: jax.Array, acc: Any, kernel: str, pool_size: int,
           lanes_for=_ray_lanes) -> Any:
     """Run accumulator ``acc`` for every row of ``table`` (one ray per row, see
@@ -133,12 +153,62 @@ def trace(accel: Any, table: jax.Array, acc: Any, kernel: str, pool_size: int,
 
     Returns:
       The accumulator state of every row, leading axis ``N``.
+
+    Under ``jax.vmap`` (a ray query of an accelerator that overrides
+    :meth:`~jaxcast.accel.base.Accelerator.batched_pool`, with a closest-hit or
+    any-hit accumulator), the batch runs as one pool: ``table`` ``(B, N, C)`` becomes
+    one queue of ``B * N`` rows, the accelerator one structure over the ``B`` copies
+    (``batched_pool``), and each row's answer is the one a single query of its copy
+    gives (the same triangle and ``t``; a ray's traversal does not depend on the other
+    lanes). The gradient never flows through this search (its inputs are
+    ``stop_gradient``-ed), so ``custom_vmap``'s lack of reverse mode does not arise.
     """
     accel = jax.lax.stop_gradient(accel)
+    table = jax.lax.stop_gradient(table)
+    if (lanes_for is _ray_lanes and type(acc) in _POOLABLE
+            and type(accel).batched_pool is not Accelerator.batched_pool):
+        return _pooling_trace(acc, kernel, pool_size)(accel, table)
+    return _trace(accel, table, acc, kernel, pool_size, lanes_for)
+
+
+def _pooling_trace(acc: Any, kernel: str, pool_size: int):
+    """``(accel, table) -> state``: :func:`_trace`, whose ``vmap`` runs one pool over
+    the batch (see :func:`trace`)."""
+
+    @jax.custom_batching.custom_vmap
+    def run(accel, table):
+        return _trace(accel, table, acc, kernel, pool_size, _ray_lanes)
+
+    @run.def_vmap
+    def run_batched(copies, in_batched, accel, table):
+        accel_batched, table_batched = in_batched
+        if not table_batched:
+            table = jnp.broadcast_to(table, (copies,) + table.shape)
+        rows = table.shape[1]
+        queue = table.reshape((copies * rows,) + table.shape[2:])
+        if any(jax.tree_util.tree_leaves(accel_batched)):
+            pooled = accel.batched_pool(copies, accel_batched, rows)
+        else:  # one structure: only the rays are batched
+            pooled = accel
+        if pooled is None:  # the structure cannot pool this batch: one pool per copy
+            axes = jax.tree_util.tree_map(lambda b: 0 if b else None, accel_batched)
+            out = jax.vmap(run.fun, in_axes=(axes, 0))(accel, table)
+        else:
+            # Through ``run`` again, so that an enclosing vmap pools its batch too.
+            out = jax.tree_util.tree_map(
+                lambda x: x.reshape((copies, rows) + x.shape[1:]), run(pooled, queue))
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run
+
+
+def _trace(accel: Any, table: jax.Array, acc: Any, kernel: str, pool_size: int,
+           lanes_for) -> Any:
+    """:func:`trace` as one pool over ``table``."""
     n = table.shape[0]
     p = int(min(pool_size, n))
     ids = jnp.arange(p, dtype=jnp.int32)
-    lanes = lanes_for(table, ids)
+    lanes = _pool_lanes(table, ids, accel, lanes_for)
     state = accel.traversal_init(lanes)
     acc_state = acc.init(lanes)
     out = jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), acc_state)
@@ -161,7 +231,7 @@ def trace(accel: Any, table: jax.Array, acc: Any, kernel: str, pool_size: int,
         nxt = jnp.minimum(nxt + count[-1], n)
         # The lanes' ray constants are recomputed from the ray table at each refill:
         # cheaper than carrying (and copying) them through the loop.
-        lanes = lanes_for(table, ids)
+        lanes = _pool_lanes(table, ids, accel, lanes_for)
         state = accel.traversal_restart(state, finished, lanes)
         acc_state = select_lanes(finished, acc.init(lanes), acc_state)
         # The steps run in an inner loop, so each step's results still reach the next
