@@ -7,6 +7,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -166,6 +167,54 @@ def test_move_under_jit_and_vmap_matches_building_each_environment(scene):
         assert np.array_equal(np.asarray(hits.geom[e]), np.asarray(ref.geom))
         assert np.array_equal(np.asarray(hits.prim[e]), np.asarray(ref.prim))
         np.testing.assert_allclose(np.asarray(hits.t[e]), np.asarray(ref.t), rtol=1e-5)
+
+
+def _while_loop_lanes(jaxpr) -> set:
+    """Shapes of the loop counters (int32 carries) of every while loop in ``jaxpr``."""
+    shapes = set()
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "while":
+            shapes |= {v.aval.shape for v in eqn.outvars if v.aval.dtype == jnp.int32}
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            shapes |= _while_loop_lanes(sub)
+    return shapes
+
+
+@pytest.mark.xla_numerics
+def test_vmap_over_environments_is_one_lane_pool_with_each_environments_answers(scene):
+    """Under vmap over environments (moved instances, per-environment rays), closest
+    hits equal each environment's own query exactly (instance, face, t) and gradients
+    of t through move equal each environment's; the search is one lane pool over all
+    environments' rays, not a pool per environment."""
+    rng = np.random.default_rng(23)
+    moved = scene.transforms.copy()
+    moved[:, :3, 3] += rng.uniform(-0.3, 0.3, (len(moved), 3))
+    envs = jnp.asarray(np.stack([scene.transforms, moved]), jnp.float32)
+    o = np.stack([scene.o[:64], scene.o[128:192]]).astype(np.float32)
+    d = np.stack([scene.d[:64], scene.d[128:192]]).astype(np.float32)
+
+    def query(T, o, d):
+        return jc.closest_hit(scene.inst.move(T), jc.Rays(o, d))
+
+    def loss(T, o, d):  # the hits as well, so each program traverses once
+        h = query(T, o, d)
+        return jnp.sum(jnp.where(h.hit, h.t, 0)), h
+
+    grad = jax.grad(loss, has_aux=True)
+    grads, hits = jax.jit(jax.vmap(grad))(envs, o, d)
+    one = jax.jit(grad)
+    for e in range(2):
+        ref_grad, ref = one(envs[e], o[e], d[e])
+        assert np.asarray(ref.hit).mean() > 0.1
+        for field in ("geom", "prim", "t"):
+            assert np.array_equal(np.asarray(getattr(hits, field)[e]),
+                                  np.asarray(getattr(ref, field))), field
+        np.testing.assert_allclose(np.asarray(grads[e]), np.asarray(ref_grad), rtol=1e-5,
+                                   atol=1e-5)
+    assert np.abs(np.asarray(grads)).max() > 0
+    # One pool of both environments' 128 rays, not two pools of 64 in lockstep.
+    lanes = _while_loop_lanes(jax.make_jaxpr(jax.vmap(query))(envs, o, d).jaxpr)
+    assert (128,) in lanes and (2, 64) not in lanes, lanes
 
 
 def test_gradients_with_respect_to_a_transform_match_finite_differences(scene):
