@@ -11,7 +11,9 @@
 (c) 256 environments, each 8 moving objects (``--c-scene models``: Spot, fandisk and
     the rocker arm, 97k triangles together; ``primitives``: spheres, boxes, capsules)
     and a 64x64 depth camera: one environment step (``move`` plus the depth image),
-    vmapped over the environments inside ``jit``, against rebuilding the flattened BVH
+    vmapped over the environments inside ``jit`` (one lane pool over every
+    environment's rays; also as one pool per environment in lockstep, how vmap batches
+    the search without the query's vmap rule), against rebuilding the flattened BVH
     inside ``jit`` (the device build; timed over ``--rebuild-envs`` and scaled),
     against ``mjx.ray`` on the same meshes (timed over ``--mjx-rays`` rays and scaled)
     and MuJoCo's ``mj_multiRay`` (C, one environment after another).
@@ -221,30 +223,53 @@ def part_c(args, jc, jax):
             return jc.closest_hit(jc.BVH.build(jc.Mesh(v, faces)), jc.Rays(o, d)).t
         return jax.vmap(one)(transforms)
 
+    # The search as vmap batches it without the queries' vmap rule: one lane pool per
+    # environment, all run in lockstep until the slowest environment finishes.
+    from jaxcast.query import casting, driver
+    from jaxcast.query.accumulators import ClosestAccumulator
+
+    def lockstep_t(accel, rays):
+        t, row = driver._trace(accel, driver.ray_table(accel, rays), ClosestAccumulator(),
+                               "watertight", driver.DEFAULT_POOL_SIZE, driver._ray_lanes)
+        return casting._hits_of_rows(accel, rays, t, row).t
+
+    @jax.jit
+    def step_lockstep(transforms):
+        return jax.vmap(lambda t: lockstep_t(inst.move(t), jc.Rays(o, d)))(transforms)
+
     Tj = jnp.asarray(T, jnp.float32)
     depth = {}
     timing = {}
     # The rebuild is timed over the first --rebuild-envs environments (its cost is
     # linear in them) and scaled to all.
     few = min(args.rebuild_envs, envs)
-    for name, fn, count in (("instances", step_instances, envs), ("rebuild", step_rebuild, few)):
+    variants = (("instances", step_instances, envs), ("lockstep", step_lockstep, envs),
+                ("rebuild", step_rebuild, few))
+    compile_s, times = {}, {name: [] for name, _, _ in variants}
+    for name, fn, count in variants:
         t0 = time.perf_counter()
         depth[name] = np.asarray(jax.block_until_ready(fn(Tj[0, :count])))
-        compile_s = time.perf_counter() - t0
-        times = []
-        for s in range(1, steps):
+        compile_s[name] = time.perf_counter() - t0
+    for s in range(1, steps):  # alternated: the machine is noisy
+        for name, fn, count in variants:
             t0 = time.perf_counter()
             jax.block_until_ready(fn(Tj[s, :count]))
-            times.append(time.perf_counter() - t0)
-        timing[name] = float(np.median(times)) * envs / count
-        print(f"(c) {name:9s}: {timing[name] * 1e3:.1f} ms per step of {envs} environments "
+            times[name].append(time.perf_counter() - t0)
+    labels = dict(instances="instances (one lane pool)",
+                  lockstep="instances, a lane pool per environment in lockstep",
+                  rebuild="rebuilt BVH")
+    for name, fn, count in variants:
+        timing[name] = float(np.median(times[name])) * envs / count
+        print(f"(c) {labels[name]}: {timing[name] * 1e3:.1f} ms per step of {envs} environments "
               f"({timing[name] / envs * 1e6:.0f} us per environment, timed over {count}; "
-              f"first call {compile_s:.1f} s)", flush=True)
+              f"first call {compile_s[name]:.1f} s)", flush=True)
+    assert np.array_equal(depth["instances"], depth["lockstep"]), "pooled and lockstep differ"
     a, b = depth["instances"][:few], depth["rebuild"]
     with np.errstate(invalid="ignore"):
         agree = np.mean((np.isinf(a) & np.isinf(b)) | (np.abs(a - b) <= 1e-4 * np.abs(b)))
-    print(f"(c) depth agreement instances vs rebuilt BVH: {agree:.6f}; rebuild / instances "
-          f"{timing['rebuild'] / timing['instances']:.1f}x", flush=True)
+    print(f"(c) depth agreement instances vs rebuilt BVH: {agree:.6f} (one pool and lockstep "
+          f"equal); rebuild / instances {timing['rebuild'] / timing['instances']:.1f}x, "
+          f"lockstep / instances {timing['lockstep'] / timing['instances']:.1f}x", flush=True)
     try:
         import mujoco
         from mujoco import mjx
