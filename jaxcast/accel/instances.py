@@ -38,6 +38,12 @@ environment holds only its top tree (a step then gathers from both tables). Node
 (``TOP = 2**30``); a bottom leaf is the BVH's ``-1 - (row * 16 + count - 1)`` in the
 concatenated triangle table; the leaf of instance ``i`` is ``-1 - (TOP + i)``.
 
+Under ``vmap`` over environments, ray queries run one lane pool over every
+environment's rays (:meth:`Instances.batched_pool`): the environments' top trees are
+stacked into one table, environment ``e``'s internal codes offset by ``e`` times the
+top rows and its instance leaves by ``e * M``, so one traversal serves them all, each
+lane starting at its own environment's top root.
+
 Signed distances take the sign from the nearest instance's own mesh: the feature
 pseudonormals are those of each shared mesh in object space (:meth:`row_vertex_ids`
 welds vertices within each mesh only), taken to world space by the cofactor matrix of
