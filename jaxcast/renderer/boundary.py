@@ -28,7 +28,8 @@ with points sampled on the curves:
 Each sample counts once its curve point is found visible (nothing between it and the
 eye, and for cast shadows between the light and the edge). It renders the radiance on
 both sides of its curve (:func:`side_rays`: camera rays a few ulps of the image's size
-off it, or on the side a mesh edge's faces leave, what lies behind the edge) and adds
+off it, or on the side a mesh edge's faces leave, what lies behind the edge; a side
+covered by the edge's own faces is shaded at the edge point itself, :func:`on_curve`) and adds
 to its pixel ``w (n . (x - stop_gradient(x)))``, with ``w`` the jump over the sample's
 density (no gradient). That term is exactly zero, so the forward
 image is unchanged, and its derivative in any direction (``jvp``, ``vjp``, ``grad``)
@@ -43,12 +44,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..query import any_hit, closest_hit
+from ..query import Hits, any_hit, closest_hit
+from ..query.hits import hit_faces
 from ..rays import EMPTY_TMAX, EMPTY_TMIN, Camera, Rays, unchecked_rays
 from .edges import NO_FACE, segment_points
 
 __all__ = ["BoundarySamples", "primary_samples", "shadow_samples", "terminator_samples",
-           "side_rays", "boundary_term", "SIDE_OFFSET_ULPS"]
+           "side_rays", "on_curve", "boundary_term", "SIDE_OFFSET_ULPS"]
 
 # Distance of the two evaluation points from the curve, in units of the rounding of
 # the image's pixel coordinates (this many ulps of the image's size): far enough that
@@ -87,6 +89,9 @@ class BoundarySamples(NamedTuple):
         lies behind the edge, seen by the ray through ``xy`` itself past ``behind``.
         0 where both sides are sampled just off the curve (crossings, shadows).
       behind: distance from the eye to the edge point (where ``faces_side != 0``).
+      rows: ``(N, 2)`` int32 triangle-table rows of the faces of the mesh edge the
+        sample lies on (:data:`~jaxcast.renderer.edges.NO_FACE` for a boundary edge's
+        missing face, and both for crossings and shadows, which lie on no edge).
     """
 
     xy: jax.Array
@@ -94,6 +99,7 @@ class BoundarySamples(NamedTuple):
     weight: jax.Array
     faces_side: jax.Array
     behind: jax.Array
+    rows: jax.Array
 
 
 def _safe_div(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -118,6 +124,11 @@ def _edge_corners(scene, coords: jax.Array):
     has_b = e.row_b != NO_FACE
     qb = tri[jnp.where(has_b, e.row_b, 0), (e.corner_b + 2) % 3]
     return p0, p1, qa, jnp.where(has_b[:, None], qb, qa), has_b
+
+
+def _edge_rows(scene) -> jax.Array:
+    """``(E, 2)`` int32 rows of each edge's faces (face B :data:`NO_FACE` where none)."""
+    return jnp.stack([scene.edges.row_a, scene.edges.row_b], axis=-1).astype(jnp.int32)
 
 
 def _folds(p0, p1, qa, qb, has_b, viewpoint) -> jax.Array:
@@ -195,11 +206,12 @@ def _seen(scene, origin: jax.Array, point: jax.Array) -> jax.Array:
 
 
 def _projected_samples(scene, cam: Camera, key: jax.Array, n: int, p0, p1, qa, usable,
-                       is_edge) -> BoundarySamples:
+                       is_edge, rows) -> BoundarySamples:
     """``n`` points on the image of segments ``p0 -> p1`` ``(E, 3)`` where ``usable``,
     uniform along their total projected length clipped to the image and to the front
     of the camera. ``is_edge`` marks mesh edges whose faces (third vertex ``qa``) all
-    lie on one side of the curve: their other side is what lies behind them."""
+    lie on one side of the curve: their other side is what lies behind them. ``rows``
+    ``(E, 2)``: the faces of each segment that is a mesh edge (:data:`NO_FACE` else)."""
     fixed = jax.lax.stop_gradient
     eye = cam.eye.astype(p0.dtype)
     # Clip to the part in front of the camera (depth >= NEAR_FRACTION of the far end).
@@ -234,8 +246,9 @@ def _projected_samples(scene, cam: Camera, key: jax.Array, n: int, p0, p1, qa, u
     side = jnp.sign(jnp.sum(normal * (third - fixed(xy)), axis=-1))
     faces_side = jnp.where(is_edge[index], side, 0)
     behind = jnp.linalg.norm(fixed(point) - fixed(eye), axis=-1)
+    rows = rows[index]
     return BoundarySamples(xy=xy, normal=normal, weight=fixed(weight), faces_side=faces_side,
-                           behind=behind)
+                           behind=behind, rows=rows)
 
 
 def _scene_coords(scene, *others) -> jax.Array:
@@ -254,13 +267,15 @@ def primary_samples(scene, cam: Camera, key: jax.Array, n: int) -> BoundarySampl
     creases = _creases(scene, *(fixed(x) for x in (p0, p1, qa, qb)), has_b)
     usable = folds | creases
     is_edge = folds
+    rows = _edge_rows(scene)
     if scene.crossing_pairs.shape[0]:
         s0, s1, ok = _crossing_segments(scene, coords)
         p0, p1 = jnp.concatenate([p0, s0]), jnp.concatenate([p1, s1])
         qa = jnp.concatenate([qa, s0])
         usable = jnp.concatenate([usable, ok])
         is_edge = jnp.concatenate([is_edge, jnp.zeros(s0.shape[0], bool)])
-    return _projected_samples(scene, cam, key, n, p0, p1, qa, usable, is_edge)
+        rows = jnp.concatenate([rows, jnp.full((s0.shape[0], 2), NO_FACE, rows.dtype)])
+    return _projected_samples(scene, cam, key, n, p0, p1, qa, usable, is_edge, rows)
 
 
 def terminator_samples(scene, cam: Camera, light_index: int, key: jax.Array, n: int) -> BoundarySamples:
@@ -278,7 +293,8 @@ def terminator_samples(scene, cam: Camera, light_index: int, key: jax.Array, n: 
     # Creases are primary curves too (their jump includes the light's).
     creases = _creases(scene, *(fixed(x) for x in (p0, p1, qa, qb)), has_b)
     usable = has_b & from_light & ~from_eye & ~creases
-    return _projected_samples(scene, cam, key, n, p0, p1, qa, usable, jnp.zeros(p0.shape[0], bool))
+    return _projected_samples(scene, cam, key, n, p0, p1, qa, usable, jnp.zeros(p0.shape[0], bool),
+                              _edge_rows(scene))
 
 
 def _plane_point(light: jax.Array, through: jax.Array, tri: jax.Array) -> jax.Array:
@@ -338,7 +354,7 @@ def shadow_samples(scene, cam: Camera, light_index: int, key: jax.Array, n: int)
     xy = jnp.where(ok[:, None], xy, 0)
     zero = jnp.zeros_like(weight)
     return BoundarySamples(xy=xy, normal=_perp(fixed(dxy)), weight=fixed(weight), faces_side=zero,
-                           behind=zero)
+                           behind=zero, rows=jnp.full((n, 2), NO_FACE, jnp.int32))
 
 
 def side_rays(scene, cam: Camera, samples: BoundarySamples) -> Rays:
@@ -350,7 +366,8 @@ def side_rays(scene, cam: Camera, samples: BoundarySamples) -> Rays:
     of its distance: a floor under an object); elsewhere that side is what lies behind
     the edge, seen by the ray through the sample itself from past the edge point on. So
     a contour crowded by other edges (a scan's small folds) is not counted twice where
-    an offset point would cross the next edge.
+    an offset point would cross the next edge. :func:`on_curve` then moves the sides a
+    mesh edge's own faces cover onto the curve.
     """
     fixed = jax.lax.stop_gradient
     xy = fixed(samples.xy)
@@ -370,6 +387,57 @@ def side_rays(scene, cam: Camera, samples: BoundarySamples) -> Rays:
     directions = jnp.where(use_behind[:, None], jnp.tile(through.directions, (2, 1)), rays.directions)
     tmin = jnp.where(use_behind, BEHIND_FROM * jnp.tile(samples.behind, 2), 0)
     return unchecked_rays(rays.origins, directions, tmin=tmin.astype(xy.dtype))
+
+
+def _barycentrics(coords: jax.Array, point: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``u, v`` ``(N,)`` of ``point`` ``(N, 3)`` projected into triangles ``coords``
+    ``(N, 9)`` (``point = (1-u-v) v0 + u v1 + v v2``; 1/3 each for degenerate ones)."""
+    v0, v1, v2 = coords[:, 0:3], coords[:, 3:6], coords[:, 6:9]
+    e1, e2, w = v1 - v0, v2 - v0, point - v0
+    d00, d01, d11 = (jnp.sum(a * b, axis=-1) for a, b in ((e1, e1), (e1, e2), (e2, e2)))
+    d20, d21 = jnp.sum(w * e1, axis=-1), jnp.sum(w * e2, axis=-1)
+    det = d00 * d11 - d01 * d01
+    third = jnp.full_like(det, 1 / 3)
+    u = jnp.where(det > 0, _safe_div(d11 * d20 - d01 * d21, det), third)
+    v = jnp.where(det > 0, _safe_div(d00 * d21 - d01 * d20, det), third)
+    return u, v
+
+
+def on_curve(scene, cam: Camera, samples: BoundarySamples, rays: Rays, hits: Hits):
+    """``(rays, hits)`` of :func:`side_rays` with the sides a mesh edge's faces cover
+    moved onto the curve: where such a side's offset ray hit one of the edge's own
+    faces, the hit becomes that face at the edge point (seen along the ray through the
+    sample, barycentrics of the point on the face). The side behind a fold is left as
+    it is (it is seen through the sample already).
+
+    The radiance on that side is then the face's at the curve, not
+    :data:`SIDE_OFFSET_ULPS` into it. Along a contour the faces are seen nearly
+    edge-on: a face at cosine ``c`` to the view is a sliver about ``c`` times its size
+    wide in the image, across which smooth shading changes as fast as ``1 / c``, so a
+    point a fixed distance in reads part of that change, which the interior term
+    already counts (benchmarks/README.md measures what that costs on a scan). Where
+    the offset ray found another face (a crowded contour), the hit is kept.
+    """
+    fixed = jax.lax.stop_gradient
+    xy = fixed(samples.xy)
+    sign = jnp.asarray([-1, 1], xy.dtype)[:, None]  # behind, ahead (as side_rays)
+    # A fold's faces cover one side; a crease's or an attached shadow's, both.
+    faces_ray = ((samples.faces_side[None, :] * sign > 0) | (samples.faces_side[None, :] == 0)).reshape(-1)
+    rows = jnp.tile(samples.rows, (2, 1))
+    own = faces_ray & (hits.row >= 0) & jnp.any(hits.row[:, None] == rows, axis=-1)
+    through = fixed(cam).rays_at(xy)
+    origins = jnp.tile(through.origins, (2, 1)).astype(rays.origins.dtype)
+    directions = jnp.tile(through.directions, (2, 1)).astype(rays.directions.dtype)
+    behind = jnp.tile(samples.behind, 2).astype(hits.t.dtype)
+    coords = hit_faces(fixed(scene.bvh), hits).astype(origins.dtype)
+    u, v = _barycentrics(coords, origins + behind[:, None].astype(origins.dtype) * directions)
+    hits = hits._replace(t=jnp.where(own, behind, hits.t),
+                         u=jnp.where(own, u.astype(hits.u.dtype), hits.u),
+                         v=jnp.where(own, v.astype(hits.v.dtype), hits.v))
+    rays = unchecked_rays(jnp.where(own[:, None], origins, rays.origins),
+                          jnp.where(own[:, None], directions, rays.directions),
+                          tmin=rays.tmin, tmax=rays.tmax)
+    return rays, hits
 
 
 def boundary_term(samples: BoundarySamples, jump: jax.Array, width: int, height: int) -> jax.Array:

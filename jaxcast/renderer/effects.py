@@ -94,8 +94,8 @@ from ..query.spawn import spawn
 from .._checks import check_int
 from .._shapes import batch_bucket
 from ..geometry import face_normal, normalized, unit_normal
-from .boundary import (BoundarySamples, boundary_term, primary_samples, shadow_samples, side_rays,
-                       terminator_samples)
+from .boundary import (BoundarySamples, boundary_term, on_curve, primary_samples, shadow_samples,
+                       side_rays, terminator_samples)
 from .scene import Scene
 
 __all__ = ["render", "render_rays", "RenderResult", "RenderStats", "EFFECTS"]
@@ -535,10 +535,18 @@ def render_rays(scene: Scene, rays: Rays, *, profile: bool = False,
         raise ValueError(f"rays must be a jaxcast.Rays, got {type(rays).__name__}")
     if mirror_capacity is not None:
         check_int("mirror_capacity", mirror_capacity)
+    return _render_hits(scene, rays, None, profile, mirror_capacity)
+
+
+def _render_hits(scene: Scene, rays: Rays, adjust, profile: bool, mirror_capacity: int | None):
+    """:func:`render_rays`, with ``adjust(rays, hits) -> (rays, hits)`` (or ``None``)
+    applied to the primary hits before shading."""
     rec = _Recorder(profile)
     out: list = []
     with rec.timed("primary", out):
         hits = closest_hit(scene.bvh, rays, scene.kernel)
+        if adjust is not None:
+            rays, hits = adjust(rays, hits)
         out.append(hits)
     rec.count("primary", rays.count, rays.count)
     color, surface = _shade(scene, rays, hits, scene.max_bounces, True, rec, mirror_capacity)
@@ -661,8 +669,10 @@ def _boundary(scene: Scene, cam: Camera, key: jax.Array, edge_samples: int,
         if per_light - cast:
             parts.append(terminator_samples(scene, cam, i, keys[2 + 2 * j], per_light - cast))
     samples = BoundarySamples(*(jnp.concatenate(x) for x in zip(*parts)))
-    color, depth, _, _, stats = render_rays(still, side_rays(still, cam, samples),
-                                            mirror_capacity=mirror_capacity)
+    # The side a mesh edge's faces cover is shaded on the curve itself (on_curve).
+    color, depth, _, _, stats = _render_hits(
+        still, side_rays(still, cam, samples),
+        lambda rays, hits: on_curve(still, cam, samples, rays, hits), False, mirror_capacity)
     f = jnp.concatenate([color, jnp.isfinite(depth)[:, None].astype(color.dtype)], axis=1)
     n = edge_samples
     term = boundary_term(samples, f[:n] - f[n:], cam.width, cam.height)
