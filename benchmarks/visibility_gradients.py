@@ -13,8 +13,9 @@ Parts:
               central differences of 2048-spp renders and Mitsuba 3's
               ``direct_projective`` (``benchmarks/mitsuba_reference.py``, if installed).
   shaded      the rocker arm on a ground plane, Lambert, one point light with shadows:
-              d sum(w * image) / d (light x, light y, mesh x); the mesh motion's mean
-              over ``--vertex-keys`` keys.
+              d sum(w * image) / d (light x, light y, mesh x); the mesh motion at
+              ``--vertex-spp`` samples per pixel over ``--vertex-keys`` keys, with the
+              interior term alone (``edge_samples=0``) over the same keys.
   sweep       error and time of the shaded light-x derivative against ``edge_samples``
               and ``spp``.
   cost        the Stanford bunny (69,451 faces) at 256 x 256, ``spp=16``: the gradient
@@ -192,17 +193,28 @@ def shaded_setup(size: int):
 def part_shaded(args, record) -> None:
     size = 128
     loss = shaded_setup(size)
+    # Central differences render without edge samples: a saved run's still hold.
+    previous_fd = ({r["parameter"]: r["fd"] for r in record.get("shaded", []) if "fd" in r}
+                   if args.reuse_fd else {})
     rows = []
     for pname, which in SHADED_PARAMS.items():
-        grad = jax.jit(jax.grad(lambda t, k: loss(t, which, k, 16, size * size)))
-        # Moving the mesh moves hit points fast where it is seen edge-on (the interior
-        # term's samples near its contour are heavy-tailed): more keys for that mean.
-        est = estimate(grad, 0.0, args.vertex_keys if which == 2 else args.keys)
-        interior = float(jax.jit(jax.grad(lambda t, k: loss(t, which, k, 16, 0)))(0.0, jax.random.key(1)))
-        value = jax.jit(lambda t, k: loss(t, which, k, FD_SPP, 0))
-        fd = central_difference(value, 0.0)
-        row = dict(parameter=pname, keys=len(est["values"]), std=float(np.std(est["values"], ddof=1)),
-                   jaxcast=est["mean"], se=est["se"], interior_only=interior,
+        # Moving the mesh moves hit points fast where it is seen edge-on: the interior
+        # term's samples on its contour spread widely, and more samples per pixel (a
+        # finer stratified grid) narrow that spread faster than more keys do.
+        spp, n_keys = (args.vertex_spp, args.vertex_keys) if which == 2 else (16, args.keys)
+        grad = jax.jit(jax.grad(lambda t, k: loss(t, which, k, spp, size * size)))
+        est = estimate(grad, 0.0, n_keys)
+        interior_grad = jax.jit(jax.grad(lambda t, k: loss(t, which, k, spp, 0)))
+        interior = np.array([float(interior_grad(0.0, k))
+                             for k in keys(n_keys if which == 2 else 1)])
+        fd = previous_fd.get(pname)
+        if fd is None:
+            fd = central_difference(jax.jit(lambda t, k: loss(t, which, k, FD_SPP, 0)), 0.0)
+        row = dict(parameter=pname, spp=spp, keys=len(est["values"]),
+                   std=float(np.std(est["values"], ddof=1)), jaxcast=est["mean"], se=est["se"],
+                   interior_only=float(interior.mean()),
+                   interior_se=(float(interior.std(ddof=1) / np.sqrt(interior.size))
+                                if interior.size > 1 else None),
                    fd=fd, error_vs_fd=(est["mean"] - fd) / abs(fd), grad_s=est["seconds"])
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -268,8 +280,12 @@ def main(argv=None) -> int:
     parser.add_argument("--part", choices=sorted(PARTS), action="append",
                         help="run only these parts (repeatable; default: all)")
     parser.add_argument("--keys", type=int, default=8, help="keys per stochastic estimate")
-    parser.add_argument("--vertex-keys", type=int, default=128,
+    parser.add_argument("--vertex-keys", type=int, default=16,
                         help="keys for the shaded scene's mesh-motion derivative")
+    parser.add_argument("--vertex-spp", type=int, default=256,
+                        help="samples per pixel for the shaded scene's mesh-motion derivative")
+    parser.add_argument("--reuse-fd", action="store_true",
+                        help="shaded part: take the central differences from --out's saved run")
     parser.add_argument("--mitsuba-spp", type=int, default=256)
     parser.add_argument("--out", default=os.path.join(RESULTS, "visibility_gradients.json"))
     args = parser.parse_args(argv)
