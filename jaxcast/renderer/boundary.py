@@ -91,7 +91,9 @@ class BoundarySamples(NamedTuple):
       behind: distance from the eye to the edge point (where ``faces_side != 0``).
       rows: ``(N, 2)`` int32 triangle-table rows of the faces of the mesh edge the
         sample lies on (:data:`~jaxcast.renderer.edges.NO_FACE` for a boundary edge's
-        missing face, and both for crossings and shadows, which lie on no edge).
+        missing face, and both for crossings and shadows, which lie on no edge). Where
+        ``faces_side == 0`` (creases, attached shadows), the face behind the curve
+        first and the face ahead second.
     """
 
     xy: jax.Array
@@ -246,7 +248,11 @@ def _projected_samples(scene, cam: Camera, key: jax.Array, n: int, p0, p1, qa, u
     side = jnp.sign(jnp.sum(normal * (third - fixed(xy)), axis=-1))
     faces_side = jnp.where(is_edge[index], side, 0)
     behind = jnp.linalg.norm(fixed(point) - fixed(eye), axis=-1)
+    # A crease's or attached shadow's faces lie one on each side: face A's row first
+    # where A lies behind the curve (along -normal), else face B's.
     rows = rows[index]
+    swap = ~is_edge[index] & (side > 0)
+    rows = jnp.where(swap[:, None], rows[:, ::-1], rows)
     return BoundarySamples(xy=xy, normal=normal, weight=fixed(weight), faces_side=faces_side,
                            behind=behind, rows=rows)
 
@@ -405,26 +411,39 @@ def _barycentrics(coords: jax.Array, point: jax.Array) -> tuple[jax.Array, jax.A
 
 def on_curve(scene, cam: Camera, samples: BoundarySamples, rays: Rays, hits: Hits):
     """``(rays, hits)`` of :func:`side_rays` with the sides a mesh edge's faces cover
-    moved onto the curve: where such a side's offset ray hit one of the edge's own
-    faces, the hit becomes that face at the edge point (seen along the ray through the
-    sample, barycentrics of the point on the face). The side behind a fold is left as
-    it is (it is seen through the sample already).
+    moved onto the curve: the hit becomes that side's face at the edge point (seen
+    along the ray through the sample, barycentrics of the point on the face). A
+    crease's or an attached shadow's two faces lie one on each side; a fold's both on
+    one, and there the face its offset ray hit, if it is one of them, is the one seen.
+    The side behind a fold is left as it is (it is seen through the sample already).
 
     The radiance on that side is then the face's at the curve, not
     :data:`SIDE_OFFSET_ULPS` into it. Along a contour the faces are seen nearly
     edge-on: a face at cosine ``c`` to the view is a sliver about ``c`` times its size
     wide in the image, across which smooth shading changes as fast as ``1 / c``, so a
     point a fixed distance in reads part of that change, which the interior term
-    already counts (benchmarks/README.md measures what that costs on a scan). Where
-    the offset ray found another face (a crowded contour), the hit is kept.
+    already counts (benchmarks/README.md measures what that costs on a scan). Where a
+    fold's offset ray found another face (a crowded contour), the hit is kept.
     """
     fixed = jax.lax.stop_gradient
     xy = fixed(samples.xy)
     sign = jnp.asarray([-1, 1], xy.dtype)[:, None]  # behind, ahead (as side_rays)
-    # A fold's faces cover one side; a crease's or an attached shadow's, both.
-    faces_ray = ((samples.faces_side[None, :] * sign > 0) | (samples.faces_side[None, :] == 0)).reshape(-1)
+    # A fold's faces cover one side: the offset ray tells which of them is seen there.
+    fold_side = (samples.faces_side[None, :] * sign > 0).reshape(-1)
     rows = jnp.tile(samples.rows, (2, 1))
-    own = faces_ray & (hits.row >= 0) & jnp.any(hits.row[:, None] == rows, axis=-1)
+    own = fold_side & (hits.row >= 0) & jnp.any(hits.row[:, None] == rows, axis=-1)
+    # A crease's or an attached shadow's faces lie one on each side (rows: behind,
+    # ahead), each seen at the curve however thin it is in the image; the offset ray
+    # may have crossed it.
+    flanked = jnp.tile(samples.faces_side == 0, 2)
+    side_row = jnp.concatenate([samples.rows[:, 0], samples.rows[:, 1]])
+    flanked = flanked & (side_row != NO_FACE)
+    triangles = fixed(scene.bvh).triangles
+    geom, prim = triangles.split_prim(triangles.prim[jnp.where(flanked, side_row, 0)])
+    hits = hits._replace(row=jnp.where(flanked, side_row, hits.row).astype(hits.row.dtype),
+                         prim=jnp.where(flanked, prim, hits.prim).astype(hits.prim.dtype),
+                         geom=jnp.where(flanked, geom, hits.geom).astype(hits.geom.dtype))
+    own = own | flanked
     through = fixed(cam).rays_at(xy)
     origins = jnp.tile(through.origins, (2, 1)).astype(rays.origins.dtype)
     directions = jnp.tile(through.directions, (2, 1)).astype(rays.directions.dtype)
