@@ -84,6 +84,12 @@ def as_points(name: str, x: Any) -> Any:
         if not np.issubdtype(x.dtype, np.number):
             raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
         values = _values(x)
+        # One sum first: finite only where every value is (an overflow, or a fault,
+        # goes on to the row-by-row check).
+        if isinstance(values, np.ndarray):
+            with np.errstate(over="ignore", invalid="ignore"):
+                if np.isfinite(np.sum(values)):
+                    return x
         count, first = _faults(~_xp(values).isfinite(values).all(axis=-1))
         if count:
             raise ValueError(f"{name} must be finite: {count} rows hold NaN or inf "

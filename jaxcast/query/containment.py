@@ -6,6 +6,8 @@ most points' votes come from a per-accelerator table of the rays' crossing count
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -20,9 +22,10 @@ from .._checks import check_int
 from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from ..accel.instances import Instances
 from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
-from .dispatch import dispatch, is_traced, kept_while_alive
+from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, traversal_view
 from .._shapes import batch_bucket, pad_rows_with_last
-from .solid_cells import MAX_STEPS, SEGMENT_HITS, SolidCells, segment_plan, solid_cells, table_votes
+from .solid_cells import (MAX_STEPS, SEGMENT_HITS, SolidCells, near_surface, segment_plan, solid_cells,
+                          table_votes)
 
 __all__ = ["contains", "containment", "Containment", "CONTAINS_DIRECTIONS", "TABLE_MIN_POINTS"]
 
@@ -161,6 +164,57 @@ def _full_rays(wrapped, points, max_hits, kernel, pool_size):
 
 
 _CELLS: dict = {}
+# Rows of a batch of short segments (of full rays) below which it is not sliced over
+# threads.
+MIN_SEGMENT_ROWS = 128
+MIN_RAY_ROWS = 32
+_SIDE_POOLS: dict = {}  # by thread count, made on first use
+
+
+def _side_by_side(calls):
+    """The results (NumPy) of zero-argument ``calls``, run on up to :func:`num_threads`
+    threads at once (XLA releases the GIL while a program runs)."""
+    def run(call):
+        return jax.tree_util.tree_map(np.asarray, call())
+
+    if num_threads() < 2 or len(calls) < 2:
+        return [run(c) for c in calls]
+    return list(_side_pool().map(run, calls))
+
+
+def _in_background(call):
+    """A future of :func:`_side_by_side`'s result of ``call``, run on a thread of its
+    own where there are several (else at once)."""
+    future = Future()
+    if num_threads() < 2:
+        future.set_result(_side_by_side([call])[0])
+        return future
+    return _side_pool().submit(lambda: _side_by_side([call])[0])
+
+
+def _side_pool() -> ThreadPoolExecutor:
+    threads = max(num_threads(), 2)
+    pool = _SIDE_POOLS.get(threads)
+    if pool is None:
+        pool = _SIDE_POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="jaxcast-contains")
+    return pool
+
+
+def _sliced(program, batch, min_rows: int) -> list:
+    """Calls of ``program`` on :func:`num_threads` equal slices of host ``batch`` (a
+    pytree of ``(K, ...)`` arrays; one slice below ``2 min_rows`` rows), each padded to
+    its size bucket and cut back; none for an empty batch."""
+    n = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    if n == 0:
+        return []
+    size = batch_bucket(-(-n // max(1, min(num_threads(), n // max(min_rows, 1)))))
+    calls = []
+    for start in range(0, n, size):
+        rows = min(size, n - start)
+        part = jax.tree_util.tree_map(lambda x: pad_rows_with_last(jnp.asarray(x[start:start + size]), size),
+                                      batch)
+        calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: x[:rows], program(part)))
+    return calls
 
 
 def _solid_cells_of(accel: Any, kernel: str) -> SolidCells | None:
@@ -188,6 +242,8 @@ def _tolerance(accel, points):
     return NEAR_SURFACE_ULPS * eps * (coordinate_scale(accel, points.dtype) + own), own
 
 
+
+
 def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, pool_size: int):
     """``(crossings, full, on_surface)`` of rays ``origins + t directions`` for ``t`` up
     to ``far`` (``batch = (origins, directions, far)``), counted as the containment rays
@@ -210,16 +266,20 @@ def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, poo
 _segment_crossings_jit = jax.jit(_segment_crossings, static_argnames=("slots", "kernel", "pool_size"))
 
 
-def _nearest_side(wrapped: WithNormals, points, pool_size: int):
-    """``(near, inside)``: the point is within the near-surface tolerance, and then the
-    side of its nearest feature (as :func:`contains` decides such points)."""
+@partial(jax.jit, static_argnames=("shape", "pool_size"))
+def _nearest_side(wrapped: WithNormals, points, surface, origin, size, shape, pool_size: int):
+    """``(near, inside)`` of ``points`` ``(M, 3)``: the point is within the near-surface
+    tolerance, and then the side of its nearest feature (as :func:`contains` decides
+    such points). Only points that may lie within twice the tolerance of a triangle
+    (by the triangles of their cells, :func:`~jaxcast.query.solid_cells.near_surface`;
+    ``surface`` the table's ``(surface_cells, surface_start, surface_rows,
+    triangles)``) look for their nearest feature; the others finish at once, not near."""
     eps = float(np.finfo(points.dtype).eps)
     on_tol, own = _tolerance(wrapped.accel, points)
-    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, on_tol, pool_size)
+    maybe = near_surface(points, 2 * on_tol, *surface, origin, size, shape)
+    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, jnp.where(maybe, on_tol, -1),
+                            pool_size)
     return sd < jnp.inf, sd <= 2 * eps * own
-
-
-_nearest_side_jit = jax.jit(_nearest_side, static_argnames=("pool_size",))
 
 
 def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, kernel: str,
@@ -234,9 +294,12 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     the majority needs. Points whose rays fill their slots take three full rays.
 
     Which segments a point may need is known before any is cast (a point with a
-    shadow-free segment gets all its votes from it), so every segment is cast in one
-    batch, beside the nearest-feature side of every point that casts; the rounds
-    then take their results in order, and a segment a point did not need is unused."""
+    shadow-free segment gets all its votes from it), so every segment and full ray
+    is cast at once, in slices over the threads (:func:`num_threads`), while the
+    nearest-feature side of the points missing votes (only those that may lie within
+    the near-surface tolerance traverse) runs beside the plan and the segments; the
+    rounds then take the results in order, and a segment a point did not need is
+    unused."""
     n, r = values.shape[0], CONTAINS_DIRECTIONS.shape[0]
     dirs = _unit_directions()
     limit = max_hits // 2
@@ -257,7 +320,14 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     host = values[rows]
     size_m = batch_bucket(m)
     steps = (np.arange(1, MAX_STEPS + 1) * cells.size).astype(dtype)
-    plan = segment_plan(pad_rows_with_last(jnp.asarray(host), size_m), jnp.asarray(dirs, dtype), steps,
+    view = traversal_view(wrapped)
+    # The nearest feature's side of the points that may need it, beside the plan and
+    # the segments (it depends on neither).
+    surface = (cells.surface_cells, cells.surface_start, cells.surface_rows, cells.triangles)
+    padded = pad_rows_with_last(jnp.asarray(host), size_m)
+    sides = _in_background(lambda: _nearest_side(view, padded, surface, origin, size, shape=shape,
+                                                          pool_size=pool_size))
+    plan = segment_plan(padded, jnp.asarray(dirs, dtype), steps,
                         cells.counts, cells.shadowed, origin, size, limit, shape)
     count, one, one_far, one_base, own_far, own_base = (
         np.asarray(x)[:, :m] for x in plan)
@@ -275,16 +345,25 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     pending = np.flatnonzero(~ok & (2 * np.maximum(votes_in, votes_out) <= r))
     seg_far = np.where(free[:, pending], np.inf, own_far[:, pending].astype(np.float64))
     seg_base = np.where(free[:, pending], 0, own_base[:, pending]).astype(np.int64)
-    # Full rays (no known cell near) are cast only when a round needs them.
-    spec_k, spec_p = np.nonzero(~free[:, pending] & np.isfinite(seg_far))
+    # Every direction such a point may cast: short segments, and full rays where no
+    # known cell is near (after the segments, sliced apart: they are slower).
+    spec_k, spec_p = np.nonzero(~free[:, pending])
+    order = np.argsort(~np.isfinite(seg_far[spec_k, spec_p]), kind="stable")
+    spec_k, spec_p = spec_k[order], spec_p[order]
+    short = sel.size + int(np.sum(np.isfinite(seg_far[spec_k, spec_p])))
     slots = min(SEGMENT_HITS, max_hits)
     origins = np.concatenate([host[sel], host[pending[spec_p]]])
     directions = np.concatenate([dirs[first[sel]], dirs[spec_k]]).astype(dtype)
     lengths = np.concatenate([far, seg_far[spec_k, spec_p]]).astype(dtype)
-    casting = np.concatenate([sel, pending])
-    got = dispatch(_segment_crossings_jit, wrapped, (origins, directions, lengths),
-                   slots=slots, kernel=kernel, pool_size=pool_size) if origins.size else None
-    sides = dispatch(_nearest_side_jit, wrapped, host[casting], pool_size=pool_size) if casting.size else None
+    batch = (origins, directions, lengths)
+    calls = (_sliced(lambda part: _segment_crossings_jit(view, part, slots=slots, kernel=kernel,
+                                                         pool_size=pool_size),
+                     tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
+             + _sliced(lambda part: _segment_crossings_jit(view, part, slots=slots, kernel=kernel,
+                                                           pool_size=pool_size),
+                       tuple(x[short:] for x in batch), MIN_RAY_ROWS))
+    outs = _side_by_side(calls)
+    got = tuple(np.concatenate(x) for x in zip(*outs)) if outs else None
     crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)
     cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
     on_surface = np.zeros(m, bool)
@@ -321,17 +400,6 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
             need = pending[at]
             j = np.argmin(np.where(free[:, need], np.inf, np.nan_to_num(seg_far[:, at], posinf=1e300)), axis=0)
             row = slot[j, at]
-            if np.any(row < 0):
-                # The full rays of every point still open, at once.
-                late_k, late_p = np.nonzero((slot < 0) & ~free[:, pending] & open_all(pending))
-                more = (np.asarray(x) for x in dispatch(
-                    _segment_crossings_jit, wrapped,
-                    (host[pending[late_p]], dirs[late_k].astype(dtype), seg_far[late_k, late_p].astype(dtype)),
-                    slots=slots, kernel=kernel, pool_size=pool_size))
-                slot[late_k, late_p] = crossings.size + np.arange(late_k.size)
-                crossings, full, hit_surface = (np.concatenate([a, b]) for a, b in
-                                                zip((crossings, full, hit_surface), more))
-                row = slot[j, at]
             free[j, need] = True
             f = full[row]
             retry[need] |= f
@@ -343,10 +411,9 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
             votes_out[need] += ~f & (c % 2 == 0)
             retry[need] |= f
     decided = on_surface | (votes_in > votes_out)
-    if sides is not None:
-        near, side = (np.asarray(x) for x in sides)
-        use = cast[casting] & ~retry[casting]
-        decided[casting[use]] = np.where(near[use], side[use], decided[casting[use]])
+    near, side = (x[:m] for x in sides.result())
+    use = cast & ~retry
+    decided[use] = np.where(near[use], side[use], decided[use])
     inside[rows] = decided
     full_rows = rows[retry]
     if full_rows.size:

@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["SolidCells", "solid_cells", "table_votes", "segment_plan", "GRID_CELLS", "MAX_STEPS",
-           "SEGMENT_HITS"]
+__all__ = ["SolidCells", "solid_cells", "table_votes", "segment_plan", "near_surface", "GRID_CELLS",
+           "MAX_STEPS", "SEGMENT_HITS", "NEAR_SLOTS"]
 
 # Cells along the longest side of the mesh's box: twice the square root of the
 # triangle count (surface cells then number about a few per triangle), within these
@@ -42,6 +42,9 @@ GRID_CELLS = (32, 256)
 MAX_STEPS = 8
 # Slots of the segments' crossing counts: a segment a few cells long crosses few sheets.
 SEGMENT_HITS = 8
+# Triangles of a surface cell a point's near-surface test reads: a point in a cell that
+# more triangles meet is taken as near the surface (its nearest feature is found).
+NEAR_SLOTS = 16
 # Spare cells around the mesh's box, and the grid's offset from the box (a fraction of
 # a cell, so cell centres do not line up with a CAD mesh's round coordinates).
 PAD_CELLS = 2
@@ -67,6 +70,11 @@ class SolidCells(NamedTuple):
         index) of the shadows of every direction grown by one more cell (a segment
         whose samples avoid it crosses no shadow); ``None`` for a mesh without
         boundary edges.
+      surface_cells: ``(S,)`` int32, the flat indices of the surface cells, ascending.
+      surface_start: ``(S + 1,)`` int32: surface cell ``s``'s triangles are
+        ``surface_rows[surface_start[s]:surface_start[s + 1]]``.
+      surface_rows: ``(P,)`` int32 rows of ``triangles``, by surface cell.
+      triangles: ``(F, 9)`` the mesh's triangles (the coordinates' dtype).
     """
 
     origin: np.ndarray
@@ -74,6 +82,10 @@ class SolidCells(NamedTuple):
     shape: np.ndarray
     counts: jax.Array
     shadowed: jax.Array | None
+    surface_cells: jax.Array
+    surface_start: jax.Array
+    surface_rows: jax.Array
+    triangles: jax.Array
 
     def cell_of(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(flat index, in grid)`` of the cells of ``points`` ``(N, 3)``."""
@@ -90,10 +102,11 @@ class SolidCells(NamedTuple):
         return (np.asarray(self.shadowed)[flat >> 3] >> (flat & 7)) & 1 == 1
 
 
-def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndarray) -> np.ndarray:
-    """``shape`` bool: cells (grown by ``MARGIN``) that a triangle meets (separating
-    axis test: the cell's axes, the triangle's normal, and the nine edge x axis
-    crossings)."""
+def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndarray):
+    """``(marked, cells, rows)``: ``shape`` bool, the cells (grown by ``MARGIN``) that a
+    triangle meets (separating axis test: the cell's axes, the triangle's normal, and
+    the nine edge x axis crossings), and each (cell, triangle) pair that meets: flat
+    cell indices and triangle rows, ``(P,)`` each."""
     margin = MARGIN * h
     lo = np.floor((tri.min(axis=1) - margin - origin) / h).astype(np.int64)
     hi = np.floor((tri.max(axis=1) + margin - origin) / h).astype(np.int64)
@@ -105,6 +118,7 @@ def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndar
     reach = (h / 2 + margin) * np.abs(n).sum(axis=1)
     offset = np.einsum("ij,ij->i", n, tri[:, 0])
     marked = np.zeros(int(np.prod(shape)), bool)
+    pair_cells, pair_rows = [], []
     per_tri = np.prod(span, axis=1)
     total = np.cumsum(per_tri)
     start = 0
@@ -133,8 +147,12 @@ def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndar
                 p = np.einsum("pvi,pi->pv", corners, axis)
                 r = (h / 2 + margin) * np.abs(axis).sum(axis=1)
                 meets &= (p.min(axis=1) <= r) & (p.max(axis=1) >= -r)
-        marked[np.ravel_multi_index(ijk[meets].T, tuple(shape))] = True
-    return marked.reshape(tuple(shape))
+        flat = np.ravel_multi_index(ijk[meets].T, tuple(shape))
+        marked[flat] = True
+        pair_cells.append(flat)
+        pair_rows.append(rep[meets])
+    return (marked.reshape(tuple(shape)), np.concatenate(pair_cells or [np.zeros(0, np.int64)]),
+            np.concatenate(pair_rows or [np.zeros(0, np.int64)]))
 
 
 def _grown(mask: np.ndarray) -> np.ndarray:
@@ -271,7 +289,8 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
     ``cast(origins (M, 3), directions (M, 3), lengths (M,))`` returns ``(M,)`` distinct
     crossings of the segments (saturating at :data:`SEGMENT_HITS`).
     """
-    tri = np.asarray(coords, np.float64).reshape(-1, 3, 3)
+    coords = np.asarray(coords)
+    tri = coords.astype(np.float64).reshape(-1, 3, 3)
     lo, hi = tri.min(axis=(0, 1)), tri.max(axis=(0, 1))
     extent = float(np.max(hi - lo))
     if not np.isfinite(extent) or extent <= 0:
@@ -281,7 +300,7 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
     h = extent / cells
     origin = lo - (PAD_CELLS + OFFSET) * h
     shape = np.floor((hi - origin) / h).astype(np.int64) + PAD_CELLS + 1
-    surface = _surface_cells(tri, origin, h, shape)
+    surface, pair_cells, pair_rows = _surface_cells(tri, origin, h, shape)
     edges = _boundary_edges(tri)
     directions = np.asarray(directions, np.float64)
     plans = []
@@ -313,7 +332,14 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
     counts = jax.device_put(np.ascontiguousarray(counts.reshape(len(directions), -1).T))
     if shadowed is not None:
         shadowed = jax.device_put(np.packbits(_grown(shadowed).reshape(-1), bitorder="little"))
-    return SolidCells(origin=origin, size=h, shape=shape, counts=counts, shadowed=shadowed)
+    # The triangles of each surface cell, for the near-surface test of its points.
+    order = np.argsort(pair_cells, kind="stable")
+    cell_ids, start = np.unique(pair_cells[order], return_index=True)
+    return SolidCells(origin=origin, size=h, shape=shape, counts=counts, shadowed=shadowed,
+                      surface_cells=jax.device_put(cell_ids.astype(np.int32)),
+                      surface_start=jax.device_put(np.append(start, order.size).astype(np.int32)),
+                      surface_rows=jax.device_put(pair_rows[order].astype(np.int32)),
+                      triangles=jax.device_put(np.ascontiguousarray(coords.reshape(-1, 9))))
 
 
 # Queries on the device: one program over every point, one over the few points the
@@ -389,3 +415,33 @@ def segment_plan(points, directions, steps, counts, shadowed, origin, size, limi
         own_base.append(jnp.where(land, counts[at, j].astype(jnp.int32), 0))
     return (own, jnp.stack(one), jnp.stack(one_far), jnp.stack(one_base), jnp.stack(own_far),
             jnp.stack(own_base))
+
+
+def near_surface(points, reach, surface_cells, surface_start, surface_rows, triangles, origin, size,
+                 shape, slots: int = NEAR_SLOTS):
+    """(Inside jit.) ``(M,)`` bool: some triangle may lie within ``reach`` ``(M,)`` of
+    ``points`` ``(M, 3)``; False only where none does. The arrays are
+    :class:`SolidCells`' fields.
+
+    A triangle closer than ``reach`` has its plane and its box closer than ``reach``,
+    and meets the point's cell (grown by ``MARGIN``) where ``reach`` is far below the
+    margin: the planes and boxes of the triangles meeting the point's cell are tested. A point in a cell
+    with more than ``slots`` triangles, near a degenerate triangle, or whose ``reach``
+    exceeds a quarter of the margin, counts as near."""
+    flat, in_grid = _cells_of(points, origin, size, shape)
+    at = jnp.minimum(jnp.searchsorted(surface_cells, flat), surface_cells.shape[0] - 1)
+    found = in_grid & (surface_cells[at] == flat)
+    first = surface_start[at]
+    count = jnp.where(found, surface_start[at + 1] - first, 0)
+    slot = jnp.arange(slots, dtype=first.dtype)
+    rows = surface_rows[jnp.minimum(first[:, None] + slot, surface_rows.shape[0] - 1)]
+    v = triangles[rows].astype(points.dtype).reshape(points.shape[0], slots, 3, 3)
+    normal = jnp.cross(v[:, :, 1] - v[:, :, 0], v[:, :, 2] - v[:, :, 0])
+    offset = jnp.abs(jnp.sum(normal * (points[:, None, :] - v[:, :, 0]), axis=-1))
+    reach = reach[:, None]
+    # The triangle's plane and its box (grown by reach) must both hold the point.
+    close = ((offset <= reach * jnp.linalg.norm(normal, axis=-1))
+             & jnp.all(points[:, None, :] >= jnp.min(v, axis=2) - reach[..., None], axis=-1)
+             & jnp.all(points[:, None, :] <= jnp.max(v, axis=2) + reach[..., None], axis=-1))
+    wide = reach[:, 0] > (MARGIN / 4) * size
+    return wide | (count > slots) | jnp.any(close & (slot[None, :] < count[:, None]), axis=1)
