@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import importlib
 
+import jax
 import numpy as np
 import pytest
 import trimesh
 
 import jaxcast as jc
 from conftest import N_RAYS
-from jaxcast.testing import winding_number
+from jaxcast.testing import closest_point, winding_number
 
 solid_cells = importlib.import_module("jaxcast.query.solid_cells")
 containment_module = importlib.import_module("jaxcast.query.containment")
@@ -44,7 +45,8 @@ def test_table_matches_winding_number_and_rays_on_a_cad_mesh(fandisk_tm, fandisk
 def test_table_cavity_is_outside_and_far_points_are_free():
     """A box with a box-shaped cavity (inner shell reversed): points in the cavity are
     outside, points in the wall inside, points beyond the box outside; every point in
-    a cell away from the walls is answered without a ray."""
+    a cell away from the walls is answered without a ray; the near-surface test keeps
+    every point near a triangle."""
     outer = trimesh.creation.box(extents=(2.0, 2.0, 2.0))
     inner = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     inner.invert()
@@ -63,6 +65,26 @@ def test_table_cavity_is_outside_and_far_points_are_free():
     flat, in_grid = cells.cell_of(points)
     known = np.all(np.asarray(cells.counts)[flat] >= 0, axis=1)
     assert known[in_grid].mean() > 0.7  # most points need no ray at all
+    _check_near_surface(tm, bvh, cells, rng)
+
+
+def _check_near_surface(tm, bvh, cells, rng):
+    """The table's near-surface test (which points look for their nearest feature's
+    side): every point within its reach of the surface (float64 closest points) is
+    kept, and few points well beyond it are."""
+    s, face = trimesh.sample.sample_surface(tm, 512, seed=3)
+    unit = float(containment_module._tolerance(bvh, np.ones((1, 3), np.float32))[0][0])
+    off = rng.choice(unit * np.array([0, 0.5, 1, 1.5, 1.9, 3, 8, 30, 1e3]), (512, 1))
+    off *= rng.choice([-1.0, 1.0], (512, 1))
+    points = np.concatenate([s + off * tm.face_normals[face], tm.vertices]).astype(np.float32)
+    reach = 2 * np.asarray(containment_module._tolerance(bvh, points)[0])
+    near = np.asarray(jax.jit(solid_cells.near_surface, static_argnames="shape")(
+        points, reach, cells.surface_cells, cells.surface_start, cells.surface_rows, cells.triangles,
+        cells.origin.astype(np.float32), np.float32(cells.size), shape=tuple(int(x) for x in cells.shape)))
+    distance = closest_point(tm.vertices, tm.faces, points.astype(np.float64))[1]
+    assert near[distance <= reach].all() and (distance <= reach).sum() > 100
+    far = distance > 4 * reach
+    assert far.sum() > 100 and near[far].mean() < 0.1
 
 
 def test_table_argument_is_checked(fandisk_bvh):
