@@ -19,6 +19,11 @@ every clear cell's crossing count; a chain that meets an unclear cell within
 :data:`MAX_STEPS` steps, or a segment that fills its slots, leaves its cells unknown.
 The grid has two spare cells around the mesh's box: a ray that leaves the grid leaves
 the box and crosses nothing more.
+
+The table also lists, per surface cell, the triangles that meet it: a triangle within
+a tiny distance of a point meets the point's cell, so a point whose cell's triangles
+all lie farther (by their planes and boxes, :func:`near_surface`) is not near the
+surface, and needs no nearest-feature search.
 """
 
 from __future__ import annotations
