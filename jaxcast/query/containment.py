@@ -6,7 +6,7 @@ most points' votes come from a per-accelerator table of the rays' crossing count
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -22,7 +22,7 @@ from .._checks import check_int
 from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from ..accel.instances import Instances
 from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
-from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, traversal_view
+from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, thread_pool, traversal_view
 from .._shapes import batch_bucket, pad_rows_with_last
 from .solid_cells import (MAX_STEPS, SEGMENT_HITS, SolidCells, near_surface, segment_plan, solid_cells,
                           table_votes)
@@ -168,7 +168,6 @@ _CELLS: dict = {}
 # threads.
 MIN_SEGMENT_ROWS = 128
 MIN_RAY_ROWS = 32
-_SIDE_POOLS: dict = {}  # by thread count, made on first use
 
 
 def _side_by_side(calls):
@@ -179,7 +178,7 @@ def _side_by_side(calls):
 
     if num_threads() < 2 or len(calls) < 2:
         return [run(c) for c in calls]
-    return list(_side_pool().map(run, calls))
+    return list(thread_pool(num_threads()).map(run, calls))
 
 
 def _in_background(call):
@@ -189,15 +188,7 @@ def _in_background(call):
     if num_threads() < 2:
         future.set_result(_side_by_side([call])[0])
         return future
-    return _side_pool().submit(lambda: _side_by_side([call])[0])
-
-
-def _side_pool() -> ThreadPoolExecutor:
-    threads = max(num_threads(), 2)
-    pool = _SIDE_POOLS.get(threads)
-    if pool is None:
-        pool = _SIDE_POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="jaxcast-contains")
-    return pool
+    return thread_pool(num_threads()).submit(lambda: _side_by_side([call])[0])
 
 
 def _sliced(program, batch, min_rows: int) -> list:
@@ -240,8 +231,6 @@ def _tolerance(accel, points):
     eps = float(np.finfo(points.dtype).eps)
     own = jnp.max(jnp.abs(points), axis=1)
     return NEAR_SURFACE_ULPS * eps * (coordinate_scale(accel, points.dtype) + own), own
-
-
 
 
 def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, pool_size: int):
@@ -356,12 +345,9 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     directions = np.concatenate([dirs[first[sel]], dirs[spec_k]]).astype(dtype)
     lengths = np.concatenate([far, seg_far[spec_k, spec_p]]).astype(dtype)
     batch = (origins, directions, lengths)
-    calls = (_sliced(lambda part: _segment_crossings_jit(view, part, slots=slots, kernel=kernel,
-                                                         pool_size=pool_size),
-                     tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
-             + _sliced(lambda part: _segment_crossings_jit(view, part, slots=slots, kernel=kernel,
-                                                           pool_size=pool_size),
-                       tuple(x[short:] for x in batch), MIN_RAY_ROWS))
+    program = partial(_segment_crossings_jit, view, slots=slots, kernel=kernel, pool_size=pool_size)
+    calls = (_sliced(program, tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
+             + _sliced(program, tuple(x[short:] for x in batch), MIN_RAY_ROWS))
     outs = _side_by_side(calls)
     got = tuple(np.concatenate(x) for x in zip(*outs)) if outs else None
     crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)

@@ -33,7 +33,7 @@ from .._checks import check_int
 from .._shapes import batch_bucket, pad_rows_with_last
 from ..accel.base import Accelerator
 
-__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads", "show_progress",
+__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads", "thread_pool", "show_progress",
            "MIN_ROWS_PER_THREAD"]
 
 # Fewest rows a thread is given: a slice should fill the lane pool many times over.
@@ -218,6 +218,15 @@ def num_threads() -> int:
 _POOLS: dict[int, ThreadPoolExecutor] = {}  # by thread count, made on first use
 
 
+def thread_pool(threads: int) -> ThreadPoolExecutor:
+    """The process's executor of ``threads`` workers, made on first use and kept (the
+    threads that run eager queries' slices side by side)."""
+    pool = _POOLS.get(threads)
+    if pool is None:
+        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="jaxcast")
+    return pool
+
+
 def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> Any:
     """``impl`` over ``threads`` equal slices of a concrete batch (the last padded by
     ``pad``), one compiled program run from that many threads at once (XLA releases
@@ -231,10 +240,7 @@ def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> 
     for start in range(0, count, size):
         part = jax.tree_util.tree_map(lambda x: x[start:start + size], batch)
         parts.append(pad(part, size) if count - start < size else part)
-    pool = _POOLS.get(len(parts))
-    if pool is None:
-        pool = _POOLS[len(parts)] = ThreadPoolExecutor(len(parts), thread_name_prefix="jaxcast")
-    outs = list(pool.map(lambda part: impl(accel, part, **static), parts))
+    outs = list(thread_pool(len(parts)).map(lambda part: impl(accel, part, **static), parts))
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:count], *outs)
 
 
