@@ -346,7 +346,7 @@ def part_c(args, jc, jax):
     times = []
     for s in range(1, steps):
         t0 = time.perf_counter()
-        out = jax.block_until_ready(step_mjx(*stacked[s]))
+        jax.block_until_ready(step_mjx(*stacked[s]))
         times.append(time.perf_counter() - t0)
     rays_timed = min(args.mjx_rays, len(unit))
     per_env = float(np.median(times)) / mjx_envs * len(unit) / rays_timed
