@@ -44,6 +44,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .. import kernels
 from ..query import Hits, any_hit, closest_hit
 from ..query.hits import hit_faces
 from ..rays import EMPTY_TMAX, EMPTY_TMIN, Camera, Rays, unchecked_rays
@@ -397,16 +398,15 @@ def side_rays(scene, cam: Camera, samples: BoundarySamples) -> Rays:
 
 def _barycentrics(coords: jax.Array, point: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``u, v`` ``(N,)`` of ``point`` ``(N, 3)`` projected into triangles ``coords``
-    ``(N, 9)`` (``point = (1-u-v) v0 + u v1 + v v2``; 1/3 each for degenerate ones)."""
+    ``(N, 9)`` (``point = (1-u-v) v0 + u v1 + v v2``; 1/3 each for degenerate ones): the
+    face feature of :func:`~jaxcast.kernels.closest_point_smooth` (signed sub-areas,
+    accurate on slivers)."""
+    face = jnp.full(point.shape[:1], kernels.FEATURE_FACE, jnp.int32)
+    _, u, v = kernels.closest_point_smooth(point, coords, face)
     v0, v1, v2 = coords[:, 0:3], coords[:, 3:6], coords[:, 6:9]
-    e1, e2, w = v1 - v0, v2 - v0, point - v0
-    d00, d01, d11 = (jnp.sum(a * b, axis=-1) for a, b in ((e1, e1), (e1, e2), (e2, e2)))
-    d20, d21 = jnp.sum(w * e1, axis=-1), jnp.sum(w * e2, axis=-1)
-    det = d00 * d11 - d01 * d01
-    third = jnp.full_like(det, 1 / 3)
-    u = jnp.where(det > 0, _safe_div(d11 * d20 - d01 * d21, det), third)
-    v = jnp.where(det > 0, _safe_div(d00 * d21 - d01 * d20, det), third)
-    return u, v
+    n = jnp.cross(v1 - v0, v2 - v0)
+    area = jnp.sum(n * n, axis=-1) > 0
+    return jnp.where(area, u, 1 / 3), jnp.where(area, v, 1 / 3)
 
 
 def on_curve(scene, cam: Camera, samples: BoundarySamples, rays: Rays, hits: Hits):
