@@ -421,17 +421,17 @@ class Instances(Accelerator):
         if self.top_offset >= 0 or any(jax.tree_util.tree_leaves(bottom_batched)):
             return None
 
-        def stacked(name):
+        def per_copy(name):  # (copies, ...), broadcast where vmap left it unbatched
             x = getattr(self, name)
-            if not getattr(batched, name):
-                x = jnp.broadcast_to(x, (copies,) + x.shape)
+            return x if getattr(batched, name) else jnp.broadcast_to(x, (copies,) + x.shape)
+
+        def stacked(name):
+            x = per_copy(name)
             return x.reshape((-1,) + x.shape[2:])
 
         top_nodes, count = self.top_children.shape[-2], self.inverse.shape[-2]
         copy = jnp.arange(copies, dtype=jnp.int32)[:, None, None]
-        children = self.top_children
-        if not batched.top_children:
-            children = jnp.broadcast_to(children, (copies,) + children.shape)
+        children = per_copy("top_children")
         # Internal top nodes TOP | n move by the top rows before their copy, instance
         # leaves -1 - (TOP + i) by the instances before it.
         children = jnp.where(children >= 0, children + copy * top_nodes, children - copy * count)
