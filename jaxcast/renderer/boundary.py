@@ -51,7 +51,7 @@ from ..rays import EMPTY_TMAX, EMPTY_TMIN, Camera, Rays, unchecked_rays
 from .edges import NO_FACE, segment_points
 
 __all__ = ["BoundarySamples", "primary_samples", "shadow_samples", "terminator_samples",
-           "side_rays", "on_curve", "boundary_term", "SIDE_OFFSET_ULPS"]
+           "side_rays", "on_curve", "cast_shadow_sides", "boundary_term", "SIDE_OFFSET_ULPS"]
 
 # Distance of the two evaluation points from the curve, in units of the rounding of
 # the image's pixel coordinates (this many ulps of the image's size): far enough that
@@ -95,6 +95,10 @@ class BoundarySamples(NamedTuple):
         missing face, and both for crossings and shadows, which lie on no edge). Where
         ``faces_side == 0`` (creases, attached shadows), the face behind the curve
         first and the face ahead second.
+      light: index of the light whose cast shadow the sample lies on, -1 elsewhere.
+      occluder: on a cast shadow, where the edge that casts it lies on the segment from
+        the light to the curve point, as a fraction of that segment (no gradient); 0
+        elsewhere.
     """
 
     xy: jax.Array
@@ -103,6 +107,8 @@ class BoundarySamples(NamedTuple):
     faces_side: jax.Array
     behind: jax.Array
     rows: jax.Array
+    light: jax.Array
+    occluder: jax.Array
 
 
 def _safe_div(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -254,8 +260,10 @@ def _projected_samples(scene, cam: Camera, key: jax.Array, n: int, p0, p1, qa, u
     rows = rows[index]
     swap = ~is_edge[index] & (side > 0)
     rows = jnp.where(swap[:, None], rows[:, ::-1], rows)
+    zero = jnp.zeros_like(behind)
     return BoundarySamples(xy=xy, normal=normal, weight=fixed(weight), faces_side=faces_side,
-                           behind=behind, rows=rows)
+                           behind=behind, rows=rows, light=jnp.full(n, -1, jnp.int32),
+                           occluder=zero)
 
 
 def _scene_coords(scene, *others) -> jax.Array:
@@ -361,7 +369,9 @@ def shadow_samples(scene, cam: Camera, light_index: int, key: jax.Array, n: int)
     xy = jnp.where(ok[:, None], xy, 0)
     zero = jnp.zeros_like(weight)
     return BoundarySamples(xy=xy, normal=_perp(fixed(dxy)), weight=fixed(weight), faces_side=zero,
-                           behind=zero, rows=jnp.full((n, 2), NO_FACE, jnp.int32))
+                           behind=zero, rows=jnp.full((n, 2), NO_FACE, jnp.int32),
+                           light=jnp.full(n, light_index, jnp.int32),
+                           occluder=jnp.where(ok, _safe_div(1.0, fixed(hits.t)), 0).astype(weight.dtype))
 
 
 def side_rays(scene, cam: Camera, samples: BoundarySamples) -> Rays:
@@ -457,6 +467,37 @@ def on_curve(scene, cam: Camera, samples: BoundarySamples, rays: Rays, hits: Hit
                           jnp.where(own[:, None], directions, rays.directions),
                           tmin=rays.tmin, tmax=rays.tmax)
     return rays, hits
+
+
+def cast_shadow_sides(scene, samples: BoundarySamples, rays: Rays, hits: Hits, light_index: int,
+                      index) -> jax.Array:
+    """``(C,)`` bool: whether light ``light_index`` reaches the points that the side rays
+    ``index`` (rows of :func:`side_rays`' ``2N``, on samples of that light's cast
+    shadows) hit, traced from the light to each point and stopping halfway between the
+    edge that casts the shadow and the point.
+
+    A shadow ray of the render leaves from its point moved off the receiver towards the
+    light (:func:`~jaxcast.query.spawn`, a few ulps of the coordinates): its decision
+    is the one at that moved point, whose shadow line lies off the receiver's by the
+    offset over the tangent of the angle between the receiver and the plane through
+    the light and the edge. Where the light grazes the receiver (a fold's shadow on the
+    surface next to it) that exceeds the side rays' distance from the curve
+    (:data:`SIDE_OFFSET_ULPS`), and both sides would read the same. From the light, the
+    decision is the one at the receiver point itself, on whichever side of the curve.
+    """
+    fixed = jax.lax.stop_gradient
+    dtype = rays.origins.dtype
+    light = fixed(scene.lights[light_index].position).astype(dtype)
+    hit = hits.prim[index] >= 0
+    t = jnp.where(hit, hits.t[index], 0).astype(dtype)
+    point = fixed(rays.origins[index] + t[:, None] * rays.directions[index])
+    occluder = jnp.tile(samples.occluder, 2)[index].astype(dtype)
+    hit = hit & (occluder > 0)
+    from_light = unchecked_rays(jnp.broadcast_to(light, point.shape),
+                                jnp.where(hit[:, None], point - light, 1),
+                                tmin=jnp.where(hit, 0, EMPTY_TMIN).astype(dtype),
+                                tmax=jnp.where(hit, (1 + occluder) / 2, EMPTY_TMAX).astype(dtype))
+    return ~any_hit(fixed(scene.bvh), from_light, scene.kernel)
 
 
 def boundary_term(samples: BoundarySamples, jump: jax.Array, width: int, height: int) -> jax.Array:

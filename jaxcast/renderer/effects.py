@@ -94,8 +94,8 @@ from ..query.spawn import spawn
 from .._checks import check_int
 from .._shapes import batch_bucket
 from ..geometry import face_normal, normalized, unit_normal
-from .boundary import (BoundarySamples, boundary_term, on_curve, primary_samples, shadow_samples,
-                       side_rays, terminator_samples)
+from .boundary import (BoundarySamples, boundary_term, cast_shadow_sides, on_curve, primary_samples,
+                       shadow_samples, side_rays, terminator_samples)
 from .scene import Scene
 
 __all__ = ["render", "render_rays", "RenderResult", "RenderStats", "EFFECTS"]
@@ -447,8 +447,12 @@ def _mirror_capacity(mask: jax.Array, mirror_capacity: int | None) -> int | None
 
 
 def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: bool,
-           rec: _Recorder, mirror_capacity: int | None):
+           rec: _Recorder, mirror_capacity: int | None, decided: dict | None = None):
     """``(K, 3)`` colour of rays with closest ``hits``, and their :class:`Surface`.
+
+    ``decided`` maps a light's index to ``(rows (C,), lit (C,) bool)``: those points'
+    visibility of that light, known already (the sides of its cast shadows' edge
+    samples), in place of their shadow rays' answers.
 
     Shadow and AO rays leave only from visible points: an eager render gathers those
     into a batch (:func:`_visible_rows`) that the queries split over the cores
@@ -479,6 +483,8 @@ def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: boo
                         blocked = any_hit(scene.bvh, _shadow_rays(scene, rays, hits, surface, index,
                                                                   light_index=i), scene.kernel)
                         rows[i] = _unblocked(index, blocked, k)
+                    if decided and i in decided:
+                        rows[i] = rows[i].at[decided[i][0]].set(decided[i][1])
                     rec.count("shadow", visible_points, traced)
                 visible = jnp.stack(rows)
                 out.append(visible)
@@ -538,9 +544,11 @@ def render_rays(scene: Scene, rays: Rays, *, profile: bool = False,
     return _render_hits(scene, rays, None, profile, mirror_capacity)
 
 
-def _render_hits(scene: Scene, rays: Rays, adjust, profile: bool, mirror_capacity: int | None):
+def _render_hits(scene: Scene, rays: Rays, adjust, profile: bool, mirror_capacity: int | None,
+                 decide=None):
     """:func:`render_rays`, with ``adjust(rays, hits) -> (rays, hits)`` (or ``None``)
-    applied to the primary hits before shading."""
+    applied to the primary hits before shading, and ``decide(rays, hits)`` (or
+    ``None``) giving :func:`_shade`'s ``decided`` lights."""
     rec = _Recorder(profile)
     out: list = []
     with rec.timed("primary", out):
@@ -549,7 +557,9 @@ def _render_hits(scene: Scene, rays: Rays, adjust, profile: bool, mirror_capacit
             rays, hits = adjust(rays, hits)
         out.append(hits)
     rec.count("primary", rays.count, rays.count)
-    color, surface = _shade(scene, rays, hits, scene.max_bounces, True, rec, mirror_capacity)
+    decided = decide(rays, hits) if decide is not None else None
+    color, surface = _shade(scene, rays, hits, scene.max_bounces, True, rec, mirror_capacity,
+                            decided)
     depth = jnp.where(surface.hit, hits.t, jnp.inf)
     albedo = jnp.where(surface.hit[:, None], surface.albedo,
                        scene.background.astype(surface.albedo.dtype))
@@ -662,23 +672,34 @@ def _boundary(scene: Scene, cam: Camera, key: jax.Array, edge_samples: int,
     per_light = edge_samples // (2 * len(shadowing)) if shadowing else 0
     cast = per_light // 2
     keys = jax.random.split(key, 1 + 2 * len(shadowing))
+    n = edge_samples
     parts = [primary_samples(scene, cam, keys[0], edge_samples - per_light * len(shadowing))]
+    cast_rows = {}  # light: rows of its cast-shadow samples' side rays (of 2n)
     for j, i in enumerate(shadowing):
         if cast:
+            start = sum(p.weight.shape[0] for p in parts)
+            cast_rows[i] = jnp.asarray(np.r_[start:start + cast, n + start:n + start + cast], jnp.int32)
             parts.append(shadow_samples(scene, cam, i, keys[1 + 2 * j], cast))
         if per_light - cast:
             parts.append(terminator_samples(scene, cam, i, keys[2 + 2 * j], per_light - cast))
     samples = BoundarySamples(*(jnp.concatenate(x) for x in zip(*parts)))
+
+    def decide(rays, hits):
+        # Whether the light reaches each side of a cast shadow is traced from the light.
+        return {i: (rows, cast_shadow_sides(still, samples, rays, hits, i, rows))
+                for i, rows in cast_rows.items()}
+
     # The side a mesh edge's faces cover is shaded on the curve itself (on_curve).
     color, depth, _, _, stats = _render_hits(
         still, side_rays(still, cam, samples),
-        lambda rays, hits: on_curve(still, cam, samples, rays, hits), False, mirror_capacity)
+        lambda rays, hits: on_curve(still, cam, samples, rays, hits), False, mirror_capacity,
+        decide)
     f = jnp.concatenate([color, jnp.isfinite(depth)[:, None].astype(color.dtype)], axis=1)
-    n = edge_samples
     term = boundary_term(samples, f[:n] - f[n:], cam.width, cam.height)
     # Per sample: a visibility ray and a look at the side its edge's faces leave; per
-    # cast-shadow sample one more visibility ray and a closest hit from the light.
-    from_lights = 2 * edge_samples + 2 * cast * len(shadowing)
+    # cast-shadow sample one more visibility ray, a closest hit from the light and a
+    # ray from the light to each side.
+    from_lights = 2 * edge_samples + 4 * cast * len(shadowing)
     return term, sum(stats.rays.values()) + from_lights, sum(stats.slots.values()) + from_lights
 
 
