@@ -170,39 +170,61 @@ def test_intersection_edge_matches_closed_form():
     assert abs(float(got) - expected) <= 0.01 * abs(expected), (float(got), expected)
 
 
+def _shadow_window_loss(light_y, light_x, scene, cam, w, key):
+    """``sum(w * red)`` of ``scene`` lit by its light moved to ``(light_x, light_y, 0)``."""
+    light = jnp.stack([light_x, light_y, jnp.zeros_like(light_y)])
+    lit = scene.replace(lights=[jc.PointLight(light, SHADOW_POWER, shadows=True)])
+    return jnp.sum(w * jc.render(lit, cam, spp=16, key=key, edge_samples=2048).image[..., 0])
+
+
+# d/d light_y over keys: one program for every placement of the light and the square.
+_shadow_window_gradients = jax.jit(jax.vmap(jax.grad(_shadow_window_loss),
+                                            in_axes=(None, None, None, None, None, 0)))
+SHADOW_POWER = 10.0
+
+
 @pytest.mark.xla_numerics
-def test_shadow_edge_matches_closed_form():
-    """The shadow of a square on a plane from a point light straight above it: the
-    derivative of a window of the image around one shadow edge with respect to the
-    light's height, interior (irradiance) and boundary (the edge moves) terms together,
-    against a float64 quadrature of the box-filtered image."""
-    side, height, light_y, albedo, power = 1.0, 1.0, 3.0, 0.8, 10.0
+@pytest.mark.parametrize("light_x, light_y, height, eye_shift, batches, tolerance",
+                         [(0.0, 3.0, 1.0, 0.0, 1, 0.01), (-3.0, 1.0, 0.3, -0.01, 4, 0.05)],
+                         ids=["overhead", "grazing"])
+def test_shadow_edge_matches_closed_form(light_x, light_y, height, eye_shift, batches, tolerance):
+    """The shadow of a square on a plane from a point light: the derivative of a window
+    of the image around the shadow's far edge with respect to the light's height,
+    interior (irradiance) and boundary (the edge moves) terms together, against a
+    float64 quadrature of the box-filtered image. With the light straight above the
+    square, and low beside it (meeting the floor at 11 degrees at the edge: the
+    render's shadow rays leave from points moved off the floor, and decide the light
+    where the shadow line lies farther off the curve than the edge samples' two sides,
+    which must still read the jump: without it they read the interior term alone).
+    The grazing edge's samples spread wider: 4 batches of keys (one program), within
+    5%, three standard errors of their mean."""
+    side, albedo, power = 1.0, 0.8, SHADOW_POWER
     ground = np.array([[-4, 0, -4], [4, 0, -4], [4, 0, 4], [-4, 0, 4]], np.float32)
     occluder = SQUARE[:, [0, 2, 1]] * side + np.array([0, height, 0], np.float32)
     scene = jc.Scene([jc.Mesh(ground, SQUARE_FACES), jc.Mesh(occluder, SQUARE_FACES)],
                      materials=[jc.Material((albedo,) * 3), jc.Material((0.3,) * 3)],
-                     lights=[jc.PointLight((0, light_y, 0), power, shadows=True)], ambient=0.0,
+                     lights=[jc.PointLight((light_x, light_y, 0), power, shadows=True)], ambient=0.0,
                      background=(0, 0, 0))
-    # Looking straight down from above the shadow's edge at x = 0.75: image columns
-    # follow x, rows follow z.
-    eye_x, eye_y = 0.75, 4.0
+    stretch = light_y / (light_y - height)  # the shadow's size over the square's
+    edge_x = light_x + (0.5 * side - light_x) * stretch
+    # Looking straight down from above the shadow's far edge (or just short of it):
+    # image columns follow x, rows follow z.
+    eye_x, eye_y = edge_x + eye_shift, 4.0
     cam = jc.Camera.look_at((eye_x, eye_y, 0), (eye_x, 0, 0), up=(0, 0, -1), fov_deg=40.0,
                             width=SIZE, height=SIZE)
     f, cx, cy = float(cam.K[0, 0]), float(cam.K[0, 2]), float(cam.K[1, 2])
-    edge_x = 0.5 * side * light_y / (light_y - height)
     edge_col = cx + f * (edge_x - eye_x) / eye_y
     occluder_col = cx + f * (0.5 * side - eye_x) / (eye_y - height)
     cols = np.arange(int(edge_col) - 2, int(edge_col) + 3)
     assert cols[0] > occluder_col + 1  # the occluder's image stays out of the window
-    rows = np.arange(int(cy - 0.6 * f * edge_x / eye_y), int(cy + 0.6 * f * edge_x / eye_y))
-    w = np.zeros((SIZE, SIZE))
+    half = 0.5 * side * stretch  # the far edge's shadow spans |z| < half
+    rows = np.arange(int(cy - 0.6 * f * half / eye_y), int(cy + 0.6 * f * half / eye_y))
+    w = np.zeros((SIZE, SIZE), np.float32)
     w[np.ix_(rows, cols)] = (cols + 0.5) / SIZE
 
-    def loss(ly, key):
-        lit = scene.replace(lights=[jc.PointLight(jnp.stack([0.0, ly, 0.0]), power, shadows=True)])
-        return jnp.sum(jnp.asarray(w) * jc.render(lit, cam, spp=16, key=key, edge_samples=2048).image[..., 0])
-
-    got = float(jax.jit(jax.vmap(jax.grad(loss), in_axes=(None, 0)))(light_y, _keys(KEYS)).mean())
+    got = float(np.mean([_shadow_window_gradients(jnp.float32(light_y), jnp.float32(light_x), scene,
+                                                  cam, jnp.asarray(w), _keys(KEYS, KEYS * b))
+                         for b in range(batches)]))
 
     # Quadrature: radiance albedo * power * L / r^3 on the lit ground (x > edge_x).
     sub = 256
@@ -211,17 +233,17 @@ def test_shadow_edge_matches_closed_form():
     row = (rows[:, None] + u[None, :]).reshape(-1)
     x = eye_x + (col - cx) * eye_y / f
     z = (row - cy) * eye_y / f
-    r2 = x[None, :] ** 2 + z[:, None] ** 2 + light_y ** 2
+    r2 = (x[None, :] - light_x) ** 2 + z[:, None] ** 2 + light_y ** 2
     d_radiance = albedo * power * (r2 ** -1.5 - 3 * light_y ** 2 * r2 ** -2.5)
     weight = np.repeat((cols + 0.5) / SIZE, sub)[None, :]
     interior = np.sum(weight * d_radiance * (x[None, :] > edge_x)) / sub ** 2
-    d_edge_col = (f / eye_y) * (-0.5 * side * height / (light_y - height) ** 2)
-    r2_edge = edge_x ** 2 + z ** 2 + light_y ** 2
+    d_edge_col = (f / eye_y) * (0.5 * side - light_x) * -height / (light_y - height) ** 2
+    r2_edge = (edge_x - light_x) ** 2 + z ** 2 + light_y ** 2
     radiance_edge = albedo * power * light_y * r2_edge ** -1.5
     boundary = -(int(edge_col) + 0.5) / SIZE * d_edge_col * np.sum(radiance_edge) / sub
     expected = interior + boundary
     assert abs(boundary) > 0.3 * abs(interior)  # the edge's part is not negligible
-    assert abs(got - expected) <= 0.01 * abs(expected), (got, expected, interior, boundary)
+    assert abs(got - expected) <= tolerance * abs(expected), (got, expected, interior, boundary)
 
 
 def _edge_gradients_and_differences(loss, samples, fd_spp, h=0.01):
