@@ -29,7 +29,9 @@ Each sample counts once its curve point is found visible (nothing between it and
 eye, and for cast shadows between the light and the edge). It renders the radiance on
 both sides of its curve (:func:`side_rays`: camera rays a few ulps of the image's size
 off it, or on the side a mesh edge's faces leave, what lies behind the edge; a side
-covered by the edge's own faces is shaded at the edge point itself, :func:`on_curve`) and adds
+covered by the edge's own faces is shaded at the edge point itself, :func:`on_curve`; on a
+cast shadow, whether the light reaches each side is traced from the light,
+:func:`cast_shadow_sides`) and adds
 to its pixel ``w (n . (x - stop_gradient(x)))``, with ``w`` the jump over the sample's
 density (no gradient). That term is exactly zero, so the forward
 image is unchanged, and its derivative in any direction (``jvp``, ``vjp``, ``grad``)
@@ -477,7 +479,7 @@ def cast_shadow_sides(scene, samples: BoundarySamples, rays: Rays, hits: Hits, l
     edge that casts the shadow and the point.
 
     A shadow ray of the render leaves from its point moved off the receiver towards the
-    light (:func:`~jaxcast.query.spawn`, a few ulps of the coordinates): its decision
+    light (:func:`~jaxcast.query.spawn.spawn`, a few ulps of the coordinates): its decision
     is the one at that moved point, whose shadow line lies off the receiver's by the
     offset over the tangent of the angle between the receiver and the plane through
     the light and the edge. Where the light grazes the receiver (a fold's shadow on the
