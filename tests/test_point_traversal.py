@@ -16,6 +16,7 @@ import pytest
 
 import jaxcast as jc
 from conftest import ACCELERATORS
+from jaxcast.accel.morton import sorting_order
 from jaxcast.testing import closest_point as reference_closest_point
 from jaxcast.testing import closest_point_triangles, winding_number
 
@@ -227,3 +228,14 @@ def test_bvh_guess_grid_holds_valid_rows_near_each_cell(fandisk):
     cell_diagonal = np.linalg.norm(1 / per_unit)
     assert np.all(held <= nearest + cell_diagonal * (1 + 1e-6))
     assert np.median(held / nearest) < 1 + 1e-6
+
+
+@pytest.mark.parametrize("n", [1, 2, 1000, (1 << 17) + 3])
+def test_sorting_order_equals_a_stable_argsort(n):
+    """Two and three passes of one-key sorts (17 and 18 index bits), ties included."""
+    rng = np.random.default_rng(n)
+    code = rng.integers(0, 1 << 30, n, dtype=np.uint32)
+    code[: n // 3] = code[0]  # a run of equal codes: ties must stay in index order
+    code[n // 3: n // 2] = rng.integers(0, 4, n // 2 - n // 3)  # low digits only
+    order = np.asarray(jax.jit(sorting_order)(jnp.asarray(code)))
+    np.testing.assert_array_equal(order, np.argsort(code, kind="stable"))

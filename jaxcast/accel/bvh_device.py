@@ -3,7 +3,7 @@
 Vertices may be traced; faces are concrete, so every array size is static.
 
 1. 30-bit Morton codes of the triangle centroids in the box of the finite centroids.
-2. One ``lax.sort_key_val`` (stable) of the codes.
+2. The codes sorted, ties in index order (:func:`jaxcast.accel.morton.sorting_order`).
 3. Karras, "Maximizing Parallelism in the Construction of BVHs, Octrees, and k-d
    Trees", HPG 2012: every internal node's range and split from binary searches over
    the common-prefix length of sorted codes, ties between equal codes broken by the
@@ -37,7 +37,7 @@ from .. import kernels
 from .._pytree import replace
 from ..geometry import TriangleTable, float_dtype
 from .base import BuildInfo
-from .morton import morton30
+from .morton import morton30, sorting_order
 
 __all__ = ["build_device", "tree_bounds"]
 
@@ -171,7 +171,8 @@ def _device_arrays(vertices, faces, leaf_size):
     flat = jax.lax.stop_gradient(coords_in)
     lo, hi, finite = _triangle_boxes(flat)
     codes = _morton(lo, hi, finite)
-    sorted_codes, perm = jax.lax.sort_key_val(codes, jnp.arange(n, dtype=jnp.int32), is_stable=True)
+    perm = sorting_order(codes)
+    sorted_codes = codes[perm]
     children, leaf_rows = _topology(sorted_codes, leaf_size)
     faces_sorted = faces_j[perm]
     coords = v[faces_sorted].reshape(-1, 9)  # gradients flow to v through this gather

@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["HOST_BITS", "morton_codes", "morton30"]
+__all__ = ["HOST_BITS", "morton_codes", "morton30", "sorting_order"]
 
 HOST_BITS = 21  # per axis: 63-bit codes
 DEVICE_BITS = 10  # per axis: 30-bit codes
@@ -63,3 +63,25 @@ def morton30(points, finite):
     q = jnp.where(finite[:, None], (points - cmin) * scale, 0.0)
     q = jnp.clip(jnp.nan_to_num(q), 0, (1 << DEVICE_BITS) - 1).astype(jnp.uint32)
     return (_spread10(q[:, 0]) << 2) | (_spread10(q[:, 1]) << 1) | _spread10(q[:, 2])
+
+
+def sorting_order(code):
+    """``(N,)`` int32 permutation that sorts the 30-bit codes ``code`` ``(N,)`` uint32,
+    ties in index order: ``jnp.argsort(code, stable=True)``, in a few sorts of one
+    uint32 key each (a digit of the code above the position in the order so far,
+    least significant digit first). XLA CPU sorts one integer operand several times
+    faster than the key and index pair of an argsort."""
+    n = code.shape[0]
+    index_bits = max(n - 1, 1).bit_length()
+    digit_bits = 32 - index_bits
+    if digit_bits <= 0:
+        return jnp.argsort(code, stable=True).astype(jnp.int32)
+    position = jnp.arange(n, dtype=jnp.uint32)
+    low = jnp.uint32((1 << index_bits) - 1)
+    order = None
+    for shift in range(0, 3 * DEVICE_BITS, digit_bits):
+        digits = code if order is None else code[order]
+        digits = (digits >> shift) & jnp.uint32((1 << digit_bits) - 1)
+        step = jnp.sort((digits << index_bits) | position) & low
+        order = step if order is None else order[step]
+    return order.astype(jnp.int32)

@@ -26,7 +26,7 @@ import numpy as np
 from .. import kernels
 from .._pytree import pytree_dataclass
 from ..accel.instances import Instances
-from ..accel.morton import morton30
+from ..accel.morton import morton30, sorting_order
 from ..geometry import float_dtype, is_concrete
 from ..rays import flat_points, unflatten
 from .accumulators import NearestPointAccumulator
@@ -86,7 +86,7 @@ def _nearest_rows(accel, points, max_distance, pool_size):
     # which walk the same nodes and triangles (fewer cache misses in the gathers).
     # Each answer goes back to its point's row.
     xyz = table[:, :3]
-    order = jnp.argsort(morton30(xyz, jnp.all(jnp.isfinite(xyz), axis=1)))
+    order = sorting_order(morton30(xyz, jnp.all(jnp.isfinite(xyz), axis=1)))
     d2, row = trace(traversal, table[order], NearestPointAccumulator(), None, pool_size,
                     lanes_for=_point_lanes)
     return jnp.zeros_like(d2).at[order].set(d2), jnp.zeros_like(row).at[order].set(row)
@@ -101,8 +101,7 @@ def _evaluate(accel, points, row):
     still = jax.lax.stop_gradient(points)
     lanes = kernels.PointLanes(px=still[:, 0], py=still[:, 1], pz=still[:, 2],
                                max_d2=jnp.zeros_like(still[:, 0]))
-    found = kernels.closest_point_on_triangle(lanes, jax.lax.stop_gradient(tri),
-                                              jnp.arange(tri.shape[0]))
+    found = kernels.closest_point_on_rows(lanes, jax.lax.stop_gradient(tri))
     feature = found[3]
     r, u, v = kernels.closest_point_smooth(points, tri, feature)
     d2 = jnp.sum(r * r, axis=-1)
@@ -161,12 +160,11 @@ def signed_distance_and_geom(accel, normals, points, max_distance, pool_size: in
     table = jax.lax.stop_gradient(normals).astype(points.dtype)
     instances = isinstance(accel, Instances)
     if instances:  # the normals are per row of the shared meshes, in object space
-        inst, bottom_row = accel.decode(e["safe"])
-        n = table[bottom_row]
+        inst, row = accel.decode(e["safe"])
     else:
-        n = table[e["safe"]]
-    n = n.reshape(-1, kernels.FEATURE_COUNT, 3)
-    pick = jnp.take_along_axis(n, e["feature"][:, None, None], axis=1)[:, 0]
+        row = e["safe"]
+    # Only the nearest feature's pseudonormal: 3 of the row's 21 values.
+    pick = table.reshape(-1, 3)[row * kernels.FEATURE_COUNT + e["feature"]]
     if instances:
         pick = accel.world_normals(inst, pick)
     # The sign from traversal's own q - p (relative to the point, exact to rounding).
