@@ -147,6 +147,28 @@ def test_rays_into_vertices_and_edges_of_a_transformed_closed_mesh_never_leak():
     assert np.all(np.asarray(jc.any_hit(inst, rays)))
 
 
+@pytest.mark.xla_numerics
+def test_world_boxes_hold_every_transformed_vertex_and_are_tight(scene):
+    """Each instance's top-level world box holds every vertex of its mesh mapped in
+    float64, here and far from the origin; it is the exact box (to the rounding
+    widening) for the box mesh (8 vertices: its own hull points), and within the
+    26-DOP's slack of the exact box for the sphere and capsule."""
+    far = scene.transforms.copy()
+    far[:, :3, 3] += 1000.0
+    for transforms in (scene.transforms, far):
+        moved = scene.inst.move(transforms)
+        lo, hi = (np.asarray(x, np.float64) for x in moved._world_boxes(
+            jnp.asarray(transforms, jnp.float32)[:, :3]))
+        eps = float(np.finfo(np.float32).eps)
+        for i, (k, t) in enumerate(zip(scene.mesh_index, transforms)):
+            v = np.asarray(scene.meshes[k].vertices, np.float64) @ t[:3, :3].T + t[:3, 3]
+            assert np.all(lo[i] <= v.min(0)) and np.all(v.max(0) <= hi[i]), i
+            slack = np.max(np.maximum(v.min(0) - lo[i], hi[i] - v.max(0)))
+            extent = np.max(np.ptp(v, axis=0))
+            bound = 64 * eps * (np.abs(v).max() + extent) if k == 1 else 0.15 * extent
+            assert slack < bound, (i, slack, bound)
+
+
 def test_move_under_jit_and_vmap_matches_building_each_environment(scene):
     """vmap over environments of jit(move + closest_hit), with per-environment rays,
     equals building each environment's instances on the host."""

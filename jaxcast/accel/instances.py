@@ -5,7 +5,11 @@ their arrays are concatenated into one table. The top level is a BVH over the
 instances' world boxes, built on the host by :meth:`Instances.build` and inside
 ``jit`` by :meth:`Instances.move` (the device build of :mod:`jaxcast.accel.bvh_device`
 over one box per instance), so moving every instance costs a build over ``M`` boxes,
-never over the triangles.
+never over the triangles. An instance's world box is the box of the images of a few
+object-space points per mesh whose hull holds the mesh (:func:`_hull_points`: its
+vertices, or its 26-DOP's), widened for rounding: exact, or close to the box of the
+transformed mesh under any rotation, where the box of a rotated object box would let
+many missing rays enter the instance.
 
 Traversal walks both levels with one stack. At an instance leaf the lane's ray (or
 point) is taken into the instance's object space by the stored inverse transform, and
@@ -159,6 +163,50 @@ def _inverse_rows(transforms: jax.Array) -> jax.Array:
     return jnp.concatenate([lin_inv, shift[..., None]], axis=-1)
 
 
+def _dop_directions() -> np.ndarray:
+    """``(13, 3)`` unit normals of the 26-DOP's slabs: the axes, the face diagonals and
+    the body diagonals (each slab bounds both signs)."""
+    axes = np.eye(3)
+    faces = np.array([[1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1]])
+    body = np.array([[1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]])
+    d = np.concatenate([axes, faces, body]).astype(np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# A mesh with at most this many distinct vertices keeps them as its hull points (the
+# exact world box); one with more gets the 26-DOP's vertices (at most 48).
+HULL_POINTS = 48
+
+
+def _hull_points(coords: np.ndarray) -> np.ndarray:
+    """``(P, 3)`` float64 object-space points whose convex hull holds every vertex of
+    the triangles ``coords`` ``(F, 9)``, so that the box of their images under any
+    affine map holds the mapped mesh: the distinct vertices when there are at most
+    :data:`HULL_POINTS`, else the vertices of the mesh's 26-DOP (the intersection of
+    13 slabs, see :func:`_dop_directions`), its slabs widened by a few float32 ulps of
+    the coordinates so that the points still hold the mesh once rounded to float32.
+    Under random rotations the 26-DOP's world box is within about 15% of the exact one
+    in surface area, where the box of the rotated object box is about twice as large."""
+    v = np.unique(np.asarray(coords, np.float64).reshape(-1, 3), axis=0)
+    if len(v) <= HULL_POINTS:
+        return v
+    d = _dop_directions()
+    d = np.concatenate([d, -d])
+    scale = float(np.abs(v).max()) + float(np.ptp(v, axis=0).max())
+    support = (v @ d.T).max(axis=0) + 8 * float(np.finfo(np.float32).eps) * scale
+    # Every vertex of the polytope is where three of its planes meet.
+    triples = np.array([(a, b, c) for a in range(len(d)) for b in range(a + 1, len(d))
+                        for c in range(b + 1, len(d))])
+    planes = d[triples]
+    regular = np.abs(np.linalg.det(planes)) > 1e-6
+    triples, planes = triples[regular], planes[regular]
+    x = np.linalg.solve(planes, support[triples][..., None])[..., 0]
+    x = x[np.all(x @ d.T <= support + 1e-9 * scale, axis=1)]
+    # Corners where more than three planes meet come once per triple: keep one.
+    _, keep = np.unique(np.round(x / (1e-7 * scale)).astype(np.int64), axis=0, return_index=True)
+    return x[np.sort(keep)]
+
+
 @pytree_dataclass
 class Instances(Accelerator):
     """Instances of shared meshes, each with its own affine transform: a two-level BVH.
@@ -179,7 +227,7 @@ class Instances(Accelerator):
     root: jax.Array  # (M,) int32 bottom root node of each instance's mesh
     code_base: jax.Array  # (M,) int32: first[i] - first row of the instance's mesh
     first: jax.Array  # (M+1,) int32 faces of the instances before each (the row codes)
-    mesh_boxes: jax.Array  # (K, 2, 2, 3) object boxes of each mesh's root children
+    mesh_points: jax.Array  # (K, P, 3) object points whose hull holds each mesh (see build)
     stack_size: int = static_field()
     bottom_stack: int = static_field()
     info: BuildInfo = static_field()
@@ -231,7 +279,11 @@ class Instances(Accelerator):
             raise ValueError(f"the instances hold {first[-1]} faces together; hits encode "
                              "(instance, face) in int32, so at most 2^31 - 1 fit")
         bounds = np.concatenate([np.asarray(b.node_bounds) for b in bvhs])
-        mesh_boxes = bounds[node_start[:-1]].reshape(-1, 2, 2, 3)
+        hull = [_hull_points(np.asarray(b.triangles.coords)) for b in bvhs]
+        count = max(len(h) for h in hull)
+        # Padded with repeats of a mesh's first point: the same hull.
+        mesh_points = np.stack([np.concatenate([h, np.repeat(h[:1], count - len(h), 0)])
+                                for h in hull]).astype(bounds.dtype)
         dtype = bounds.dtype
         bottom = dict(
             triangles=TriangleTable(
@@ -243,7 +295,7 @@ class Instances(Accelerator):
             root=jnp.asarray(node_start[:-1][mesh_index].astype(np.int32)),
             code_base=jnp.asarray((first[:-1] - row_start[:-1][mesh_index]).astype(np.int32)),
             first=jnp.asarray(first.astype(np.int32)),
-            mesh_boxes=jnp.asarray(mesh_boxes),
+            mesh_points=jnp.asarray(mesh_points),
         )
         bottom_stack = max(b.stack_size for b in bvhs)
         placeholder = cls(transforms=None, inverse=None, min_scale2=None, stack_size=0,
@@ -294,21 +346,18 @@ class Instances(Accelerator):
                        stack_size=top.stack_size + self.bottom_stack)
 
     def _world_boxes(self, rows: jax.Array):
-        """``(M, 3)`` world boxes of the instances: the images of their meshes' two root
-        child boxes' corners, widened for the rounding of transforming them."""
-        boxes = self.mesh_boxes[self.mesh_index]  # (M, 2 lo/hi... ) see build
-        lo_box, hi_box = boxes[:, :, 0], boxes[:, :, 1]  # (M, 2, 3) per child
-        # A child box is empty (lo > hi) for a mesh of one leaf: use the other.
-        full = jnp.all(lo_box <= hi_box, axis=-1, keepdims=True)
-        lo_box = jnp.where(full, lo_box, lo_box[:, ::-1])
-        hi_box = jnp.where(full, hi_box, hi_box[:, ::-1])
-        bits = np.array([[(c >> k) & 1 for k in range(3)] for c in range(8)], bool)
-        corners = jnp.where(bits[None, None], hi_box[:, :, None], lo_box[:, :, None])  # (M,2,8,3)
-        world = _affine_points(rows[:, None, None], corners)
-        lo = world.min(axis=(1, 2))
-        hi = world.max(axis=(1, 2))
+        """``(M, 3)`` world boxes of the instances: the boxes of the images of their
+        meshes' hull points (:func:`_hull_points`; each is the box of the transformed
+        polytope, so it holds the transformed mesh), widened for the rounding of
+        transforming them. Per instance a box costs ``P`` transformed points, written
+        elementwise so that XLA fuses the transform into the reduction."""
+        pts = self.mesh_points[self.mesh_index]  # (M, P, 3)
+        world = [sum(rows[:, None, i, j] * pts[..., j] for j in range(3)) + rows[:, None, i, 3]
+                 for i in range(3)]
+        lo = jnp.stack([w.min(axis=1) for w in world], axis=-1)
+        hi = jnp.stack([w.max(axis=1) for w in world], axis=-1)
         eps = float(np.finfo(lo.dtype).eps)
-        # Transformed corners and the rays' transform round by a few ulps of the
+        # Transformed points and the rays' transform round by a few ulps of the
         # magnitudes: widen so that no ray that reaches the geometry in object space
         # misses the box in world space.
         pad = 16 * eps * (jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + (hi - lo))
@@ -318,6 +367,10 @@ class Instances(Accelerator):
     @property
     def num_instances(self) -> int:
         return int(self.mesh_index.shape[0])
+
+    @property
+    def num_meshes(self) -> int:
+        return int(self.mesh_points.shape[0])
 
     def decode(self, codes: jax.Array):
         """``(instance, row)`` of hit row codes (in range everywhere)."""
@@ -394,6 +447,7 @@ class Instances(Accelerator):
     @property
     def nbytes(self) -> int:
         return array_bytes((self.triangles, self.node_bounds, self.node_children,
+                            self.mesh_points,
                             self.top_bounds, self.top_children, self.transforms, self.inverse,
                             self.min_scale2, self.mesh_index, self.root, self.code_base,
                             self.first))
@@ -403,7 +457,7 @@ class Instances(Accelerator):
         return {**self.info.as_dict(), "nbytes": self.nbytes}
 
     def __repr__(self) -> str:
-        return (f"Instances(instances={self.num_instances}, meshes={self.mesh_boxes.shape[0]}, "
+        return (f"Instances(instances={self.num_instances}, meshes={self.num_meshes}, "
                 f"bottom_triangles={self.triangles.size})")
 
     # --- vmap over environments: one lane pool -------------------------------------------
@@ -417,7 +471,7 @@ class Instances(Accelerator):
         :meth:`build`, not :meth:`move`, stacked), which vmap then batches as usual.
         """
         bottom_batched = (batched.triangles, batched.node_bounds, batched.node_children,
-                          batched.first, batched.mesh_boxes)
+                          batched.first, batched.mesh_points)
         if self.top_offset >= 0 or any(jax.tree_util.tree_leaves(bottom_batched)):
             return None
 

@@ -319,7 +319,7 @@ class Scene:
         ``geom`` is its instance), ``materials`` one per instance (per-mesh materials
         are given each instance of their mesh), flat shading, no edge tables."""
         mesh_index = np.asarray(inst.mesh_index)
-        num_meshes, m = int(inst.mesh_boxes.shape[0]), int(mesh_index.shape[0])
+        num_meshes, m = inst.num_meshes, int(mesh_index.shape[0])
         if materials is not None:
             given = (materials,) if isinstance(materials, Material) else tuple(materials)
             if len(given) == num_meshes and len(given) != m:
@@ -416,7 +416,7 @@ class Scene:
     @property
     def num_meshes(self) -> int:
         if self.instanced:
-            return int(self.bvh.mesh_boxes.shape[0])
+            return self.bvh.num_meshes
         return len(self.vertex_counts)
 
     @property
