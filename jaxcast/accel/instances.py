@@ -14,7 +14,9 @@ many missing rays enter the instance.
 Traversal walks both levels with one stack. At an instance leaf the lane's ray (or
 point) is taken into the instance's object space by the stored inverse transform, and
 the walk goes on in that instance's bottom tree; when it pops an entry of the top tree
-again it is back in world space. The object-space direction is the transformed
+again it is back in world space. Either change of space takes no iteration of its own:
+the iteration that enters an instance tests its root's children in object space, the
+one that leaves tests the next top node's children with the world ray. The object-space direction is the transformed
 direction, not renormalised, so a hit's ray parameter ``t`` is the same in both
 spaces and the triangle kernel runs on the object-space triangles: watertightness holds
 within each instance exactly as for one mesh. Across instances it does not: two
@@ -626,14 +628,10 @@ class Instances(Accelerator):
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
         inside = inst >= 0
-        at = jnp.maximum(inst, 0)
-        ray = local(at, inside)
 
-        # The next triangle of the queue (the current instance's).
+        # The next triangle of the queue (the current instance's), popped.
         pending = (queue & _QUEUE_COUNT) != 0
         tri_row = jnp.minimum(queue >> _QUEUE_BITS, self.triangles.size - 1)
-        tri_t = triangle(ray, at, tri_row, pending, limit)
-        tri_code = tri_row + gather_rows(self.code_base, at)
         queue = jnp.where(pending, queue + _QUEUE_COUNT, queue)
         queue_free = (queue & _QUEUE_COUNT) == 0
 
@@ -654,10 +652,19 @@ class Instances(Accelerator):
         leaf = cur < 0
         instance_leaf = leaf & ((code & TOP) != 0)
         load = leaf & ~instance_leaf & queue_free
-        # An instance is entered from world space only: once the previous instance's
-        # triangles are done.
+        # An instance is entered from world space only (where the queue is always
+        # empty: the walk leaves an instance only once its triangles are done).
         enter = instance_leaf & queue_free & ~inside
         entered = code & _INDEX
+
+        # The lane's ray (or point) in the space of the instance it is in or enters, so
+        # that the entered root's children are tested in this same iteration. The
+        # queued triangles belong to ``inst``, which entering lanes have none of.
+        at = jnp.where(inside, inst, jnp.where(enter, entered, 0))
+        ray = local(at, inside | enter)
+        tri_t = triangle(ray, at, tri_row, pending, limit)
+        tri_code = tri_row + gather_rows(self.code_base, at)
+
         start = code >> _LEAF_SHIFT
         queue = jnp.where(load, (start << _QUEUE_BITS) | ((code & (MAX_LEAF_SIZE - 1)) + 1), queue)
         pop = (decide & ~(hit0 | hit1)) | load
@@ -674,21 +681,25 @@ class Instances(Accelerator):
                      | ((node < 0) & (((-1 - node) & TOP) != 0)))
         # (The queue as it is now: a leaf loaded this iteration still belongs to ``inst``.)
         drained = (queue & _QUEUE_COUNT) == 0
-        new_inst = jnp.where(enter, entered, jnp.where(inside & top_entry & drained, -1, inst))
+        leave = inside & top_entry & drained
+        new_inst = jnp.where(enter, entered, jnp.where(leave, -1, inst))
 
         node = jnp.where(done, NO_NODE, node)
         queue = jnp.where(done, 0, queue)
         tri_t = jnp.where(done, jnp.inf, tri_t)
 
-        # Children of the new node, tested with this iteration's ray: valid only where
-        # the lane stays in the same space (else the next iteration tests them).
+        # Children of the new node, tested in the space the lane is in now: the world
+        # ray where it has left its instance, else this iteration's ray. A top node
+        # reached with the instance's triangles still queued waits for them.
         is_internal = (node >= 0) & (node != NO_NODE)
         is_top = (node & TOP) != 0
         index = node & _INDEX
         b = self._node_rows(self.node_bounds, self.top_bounds, is_internal, is_top, index)
-        tested = is_internal & (new_inst == inst) & (is_top != inside)
-        near0 = child(ray, at, inside, [b[..., k] for k in range(6)], limit)
-        near1 = child(ray, at, inside, [b[..., k] for k in range(6, 12)], limit)
+        now_inside = new_inst >= 0
+        tested = is_internal & (is_top != now_inside)
+        ray = select_lanes(leave, lanes, ray)
+        near0 = child(ray, at, now_inside, [b[..., k] for k in range(6)], limit)
+        near1 = child(ray, at, now_inside, [b[..., k] for k in range(6, 12)], limit)
         return dict(node=node, inst=new_inst, near0=near0, near1=near1, tested=tested,
                     stack=stack, sp=sp, queue=queue, tri_t=tri_t, tri_code=tri_code), acc_state
 
