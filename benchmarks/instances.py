@@ -1,6 +1,6 @@
 """Instances (a two-level BVH) against the flattened scene and against MuJoCo's ray casts.
 
-    python benchmarks/instances.py [--part a,b,c] [--repeats 5] [--quick]
+    python benchmarks/instances.py [--part a,b,c,counts,verify] [--repeats 5] [--quick]
 
 (a) 100 instances of Spot (5,856 triangles) at random rotations, non-uniform scales and
     reflections, against the same world triangles flattened into one ``jc.BVH``: closest
@@ -104,6 +104,64 @@ def part_a(args, jc, jax):
               f"(hit {(pf >= 0).mean():.2f}); memory {inst.nbytes / 1e6:.1f} MB vs "
               f"{flat.nbytes / 1e6:.1f} MB", flush=True)
     return results
+
+
+def traversal_counts(accel, rays, jax):
+    """Mean traversal steps per ray of a closest hit, and (for instances) mean instance
+    entries per ray: every ray in one lane, stepped until it is done (no pool, so
+    that each count is the ray's own)."""
+    import jax.numpy as jnp
+    from jaxcast.query import driver
+    from jaxcast.query.accumulators import ClosestAccumulator
+
+    @jax.jit
+    def run(accel, table):
+        n = table.shape[0]
+        lanes = driver._pool_lanes(table, jnp.arange(n, dtype=jnp.int32), accel,
+                                   driver._ray_lanes)
+        acc = ClosestAccumulator()
+
+        def active(st, a):
+            return accel.traversal_active(st) & ~acc.done(a)
+
+        def body(c):
+            st, a, steps, entries = c
+            live = active(st, a)
+            new, a = accel.traversal_step(st, lanes, acc, a, "watertight")
+            if "inst" in st:
+                entries = entries + (live & (new["inst"] >= 0) & (st["inst"] < 0))
+            return new, a, steps + live, entries
+
+        zero = jnp.zeros(n, jnp.int32)
+        init = (accel.traversal_init(lanes), acc.init(lanes), zero, zero)
+        _, _, steps, entries = jax.lax.while_loop(lambda c: jnp.any(active(c[0], c[1])),
+                                                  body, init)
+        return steps.mean(), entries.mean()
+
+    steps, entries = run(accel, driver.ray_table(accel, rays))
+    return float(steps), float(entries)
+
+
+def part_counts(args, jc, jax):
+    """(a)'s scene and rays: traversal steps and instance entries per ray."""
+    from jaxcast.geometry import default_scene_path
+
+    mesh = jc.load(default_scene_path())
+    rng = np.random.default_rng(0)
+    m = 100
+    transforms = random_affine(rng, m)
+    transforms[:, :3, 3] = grid_positions(m, 1.6) + rng.uniform(-0.2, 0.2, (m, 3))
+    inst = jc.Instances.build([mesh], np.zeros(m, int), transforms)
+    v, f, _ = flattened([mesh], np.zeros(m, int), transforms)
+    flat = jc.BVH.build(jc.Mesh(v, f))
+    scene = jc.Mesh(v, f)
+    for name, (o, d) in (("camera", camera_rays(scene, args.size, args.size, view=(0.3, -0.6, 0.8))),
+                         ("random", random_rays(scene, args.size * args.size))):
+        rays = jc.Rays(o, d)
+        steps_i, entries = traversal_counts(inst, rays, jax)
+        steps_f, _ = traversal_counts(flat, rays, jax)
+        print(f"(counts) {name:6s} {len(o)} rays: steps per ray instances {steps_i:.2f}, "
+              f"flattened {steps_f:.2f}; instance entries per ray {entries:.3f}", flush=True)
 
 
 def part_b(args, jc, jax):
@@ -411,7 +469,8 @@ HERE_TESTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--part", default="a,b,c",
-                        help="a, b, c (benchmarks) and verify (agreement on --verify-rays)")
+                        help="a, b, c (benchmarks), counts ((a)'s traversal steps and instance "
+                        "entries per ray) and verify (agreement on --verify-rays)")
     parser.add_argument("--verify-rays", type=int, default=1_000_000)
     parser.add_argument("--size", type=int, default=512)
     parser.add_argument("--envs", type=int, default=256)
@@ -440,6 +499,8 @@ def main() -> None:
     if "verify" in args.part.split(","):
         verify(args, jc, jax)
     parts = args.part.split(",")
+    if "counts" in parts:
+        part_counts(args, jc, jax)
     if "a" in parts:
         part_a(args, jc, jax)
     if "c" in parts:
