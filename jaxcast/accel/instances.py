@@ -5,12 +5,18 @@ their arrays are concatenated into one table. The top level is a BVH over the
 instances' world boxes, built on the host by :meth:`Instances.build` and inside
 ``jit`` by :meth:`Instances.move` (the device build of :mod:`jaxcast.accel.bvh_device`
 over one box per instance), so moving every instance costs a build over ``M`` boxes,
-never over the triangles.
+never over the triangles. An instance's world box is the box of the images of a few
+object-space points per mesh whose hull holds the mesh (:func:`_hull_points`: its
+vertices, or its 26-DOP's), widened for rounding: exact, or close to the box of the
+transformed mesh under any rotation, where the box of a rotated object box would let
+many missing rays enter the instance.
 
 Traversal walks both levels with one stack. At an instance leaf the lane's ray (or
 point) is taken into the instance's object space by the stored inverse transform, and
 the walk goes on in that instance's bottom tree; when it pops an entry of the top tree
-again it is back in world space. The object-space direction is the transformed
+again it is back in world space. Either change of space takes no iteration of its own:
+the iteration that enters an instance tests its root's children in object space, the
+one that leaves tests the next top node's children with the world ray. The object-space direction is the transformed
 direction, not renormalised, so a hit's ray parameter ``t`` is the same in both
 spaces and the triangle kernel runs on the object-space triangles: watertightness holds
 within each instance exactly as for one mesh. Across instances it does not: two
@@ -159,6 +165,50 @@ def _inverse_rows(transforms: jax.Array) -> jax.Array:
     return jnp.concatenate([lin_inv, shift[..., None]], axis=-1)
 
 
+def _dop_directions() -> np.ndarray:
+    """``(13, 3)`` unit normals of the 26-DOP's slabs: the axes, the face diagonals and
+    the body diagonals (each slab bounds both signs)."""
+    axes = np.eye(3)
+    faces = np.array([[1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1]])
+    body = np.array([[1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]])
+    d = np.concatenate([axes, faces, body]).astype(np.float64)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# A mesh with at most this many distinct vertices keeps them as its hull points (the
+# exact world box); one with more gets the 26-DOP's vertices (at most 48).
+HULL_POINTS = 48
+
+
+def _hull_points(coords: np.ndarray) -> np.ndarray:
+    """``(P, 3)`` float64 object-space points whose convex hull holds every vertex of
+    the triangles ``coords`` ``(F, 9)``, so that the box of their images under any
+    affine map holds the mapped mesh: the distinct vertices when there are at most
+    :data:`HULL_POINTS`, else the vertices of the mesh's 26-DOP (the intersection of
+    13 slabs, see :func:`_dop_directions`), its slabs widened by a few float32 ulps of
+    the coordinates so that the points still hold the mesh once rounded to float32.
+    Under random rotations the 26-DOP's world box is within about 15% of the exact one
+    in surface area, where the box of the rotated object box is about twice as large."""
+    v = np.unique(np.asarray(coords, np.float64).reshape(-1, 3), axis=0)
+    if len(v) <= HULL_POINTS:
+        return v
+    d = _dop_directions()
+    d = np.concatenate([d, -d])
+    scale = float(np.abs(v).max()) + float(np.ptp(v, axis=0).max())
+    support = (v @ d.T).max(axis=0) + 8 * float(np.finfo(np.float32).eps) * scale
+    # Every vertex of the polytope is where three of its planes meet.
+    triples = np.array([(a, b, c) for a in range(len(d)) for b in range(a + 1, len(d))
+                        for c in range(b + 1, len(d))])
+    planes = d[triples]
+    regular = np.abs(np.linalg.det(planes)) > 1e-6
+    triples, planes = triples[regular], planes[regular]
+    x = np.linalg.solve(planes, support[triples][..., None])[..., 0]
+    x = x[np.all(x @ d.T <= support + 1e-9 * scale, axis=1)]
+    # Corners where more than three planes meet come once per triple: keep one.
+    _, keep = np.unique(np.round(x / (1e-7 * scale)).astype(np.int64), axis=0, return_index=True)
+    return x[np.sort(keep)]
+
+
 @pytree_dataclass
 class Instances(Accelerator):
     """Instances of shared meshes, each with its own affine transform: a two-level BVH.
@@ -179,7 +229,7 @@ class Instances(Accelerator):
     root: jax.Array  # (M,) int32 bottom root node of each instance's mesh
     code_base: jax.Array  # (M,) int32: first[i] - first row of the instance's mesh
     first: jax.Array  # (M+1,) int32 faces of the instances before each (the row codes)
-    mesh_boxes: jax.Array  # (K, 2, 2, 3) object boxes of each mesh's root children
+    mesh_points: jax.Array  # (K, P, 3) object points whose hull holds each mesh (see build)
     stack_size: int = static_field()
     bottom_stack: int = static_field()
     info: BuildInfo = static_field()
@@ -231,7 +281,11 @@ class Instances(Accelerator):
             raise ValueError(f"the instances hold {first[-1]} faces together; hits encode "
                              "(instance, face) in int32, so at most 2^31 - 1 fit")
         bounds = np.concatenate([np.asarray(b.node_bounds) for b in bvhs])
-        mesh_boxes = bounds[node_start[:-1]].reshape(-1, 2, 2, 3)
+        hull = [_hull_points(np.asarray(b.triangles.coords)) for b in bvhs]
+        count = max(len(h) for h in hull)
+        # Padded with repeats of a mesh's first point: the same hull.
+        mesh_points = np.stack([np.concatenate([h, np.repeat(h[:1], count - len(h), 0)])
+                                for h in hull]).astype(bounds.dtype)
         dtype = bounds.dtype
         bottom = dict(
             triangles=TriangleTable(
@@ -243,7 +297,7 @@ class Instances(Accelerator):
             root=jnp.asarray(node_start[:-1][mesh_index].astype(np.int32)),
             code_base=jnp.asarray((first[:-1] - row_start[:-1][mesh_index]).astype(np.int32)),
             first=jnp.asarray(first.astype(np.int32)),
-            mesh_boxes=jnp.asarray(mesh_boxes),
+            mesh_points=jnp.asarray(mesh_points),
         )
         bottom_stack = max(b.stack_size for b in bvhs)
         placeholder = cls(transforms=None, inverse=None, min_scale2=None, stack_size=0,
@@ -294,21 +348,18 @@ class Instances(Accelerator):
                        stack_size=top.stack_size + self.bottom_stack)
 
     def _world_boxes(self, rows: jax.Array):
-        """``(M, 3)`` world boxes of the instances: the images of their meshes' two root
-        child boxes' corners, widened for the rounding of transforming them."""
-        boxes = self.mesh_boxes[self.mesh_index]  # (M, 2 lo/hi... ) see build
-        lo_box, hi_box = boxes[:, :, 0], boxes[:, :, 1]  # (M, 2, 3) per child
-        # A child box is empty (lo > hi) for a mesh of one leaf: use the other.
-        full = jnp.all(lo_box <= hi_box, axis=-1, keepdims=True)
-        lo_box = jnp.where(full, lo_box, lo_box[:, ::-1])
-        hi_box = jnp.where(full, hi_box, hi_box[:, ::-1])
-        bits = np.array([[(c >> k) & 1 for k in range(3)] for c in range(8)], bool)
-        corners = jnp.where(bits[None, None], hi_box[:, :, None], lo_box[:, :, None])  # (M,2,8,3)
-        world = _affine_points(rows[:, None, None], corners)
-        lo = world.min(axis=(1, 2))
-        hi = world.max(axis=(1, 2))
+        """``(M, 3)`` world boxes of the instances: the boxes of the images of their
+        meshes' hull points (:func:`_hull_points`; each is the box of the transformed
+        polytope, so it holds the transformed mesh), widened for the rounding of
+        transforming them. Per instance a box costs ``P`` transformed points, written
+        elementwise so that XLA fuses the transform into the reduction."""
+        pts = self.mesh_points[self.mesh_index]  # (M, P, 3)
+        world = [sum(rows[:, None, i, j] * pts[..., j] for j in range(3)) + rows[:, None, i, 3]
+                 for i in range(3)]
+        lo = jnp.stack([w.min(axis=1) for w in world], axis=-1)
+        hi = jnp.stack([w.max(axis=1) for w in world], axis=-1)
         eps = float(np.finfo(lo.dtype).eps)
-        # Transformed corners and the rays' transform round by a few ulps of the
+        # Transformed points and the rays' transform round by a few ulps of the
         # magnitudes: widen so that no ray that reaches the geometry in object space
         # misses the box in world space.
         pad = 16 * eps * (jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + (hi - lo))
@@ -318,6 +369,10 @@ class Instances(Accelerator):
     @property
     def num_instances(self) -> int:
         return int(self.mesh_index.shape[0])
+
+    @property
+    def num_meshes(self) -> int:
+        return int(self.mesh_points.shape[0])
 
     def decode(self, codes: jax.Array):
         """``(instance, row)`` of hit row codes (in range everywhere)."""
@@ -394,6 +449,7 @@ class Instances(Accelerator):
     @property
     def nbytes(self) -> int:
         return array_bytes((self.triangles, self.node_bounds, self.node_children,
+                            self.mesh_points,
                             self.top_bounds, self.top_children, self.transforms, self.inverse,
                             self.min_scale2, self.mesh_index, self.root, self.code_base,
                             self.first))
@@ -403,7 +459,7 @@ class Instances(Accelerator):
         return {**self.info.as_dict(), "nbytes": self.nbytes}
 
     def __repr__(self) -> str:
-        return (f"Instances(instances={self.num_instances}, meshes={self.mesh_boxes.shape[0]}, "
+        return (f"Instances(instances={self.num_instances}, meshes={self.num_meshes}, "
                 f"bottom_triangles={self.triangles.size})")
 
     # --- vmap over environments: one lane pool -------------------------------------------
@@ -417,7 +473,7 @@ class Instances(Accelerator):
         :meth:`build`, not :meth:`move`, stacked), which vmap then batches as usual.
         """
         bottom_batched = (batched.triangles, batched.node_bounds, batched.node_children,
-                          batched.first, batched.mesh_boxes)
+                          batched.first, batched.mesh_points)
         if self.top_offset >= 0 or any(jax.tree_util.tree_leaves(bottom_batched)):
             return None
 
@@ -572,14 +628,10 @@ class Instances(Accelerator):
         done = acc.done(acc_state)
         limit = acc.limit(acc_state, lanes)
         inside = inst >= 0
-        at = jnp.maximum(inst, 0)
-        ray = local(at, inside)
 
-        # The next triangle of the queue (the current instance's).
+        # The next triangle of the queue (the current instance's), popped.
         pending = (queue & _QUEUE_COUNT) != 0
         tri_row = jnp.minimum(queue >> _QUEUE_BITS, self.triangles.size - 1)
-        tri_t = triangle(ray, at, tri_row, pending, limit)
-        tri_code = tri_row + gather_rows(self.code_base, at)
         queue = jnp.where(pending, queue + _QUEUE_COUNT, queue)
         queue_free = (queue & _QUEUE_COUNT) == 0
 
@@ -600,10 +652,19 @@ class Instances(Accelerator):
         leaf = cur < 0
         instance_leaf = leaf & ((code & TOP) != 0)
         load = leaf & ~instance_leaf & queue_free
-        # An instance is entered from world space only: once the previous instance's
-        # triangles are done.
+        # An instance is entered from world space only (where the queue is always
+        # empty: the walk leaves an instance only once its triangles are done).
         enter = instance_leaf & queue_free & ~inside
         entered = code & _INDEX
+
+        # The lane's ray (or point) in the space of the instance it is in or enters, so
+        # that the entered root's children are tested in this same iteration. The
+        # queued triangles belong to ``inst``, which entering lanes have none of.
+        at = jnp.where(inside, inst, jnp.where(enter, entered, 0))
+        ray = local(at, inside | enter)
+        tri_t = triangle(ray, at, tri_row, pending, limit)
+        tri_code = tri_row + gather_rows(self.code_base, at)
+
         start = code >> _LEAF_SHIFT
         queue = jnp.where(load, (start << _QUEUE_BITS) | ((code & (MAX_LEAF_SIZE - 1)) + 1), queue)
         pop = (decide & ~(hit0 | hit1)) | load
@@ -620,21 +681,25 @@ class Instances(Accelerator):
                      | ((node < 0) & (((-1 - node) & TOP) != 0)))
         # (The queue as it is now: a leaf loaded this iteration still belongs to ``inst``.)
         drained = (queue & _QUEUE_COUNT) == 0
-        new_inst = jnp.where(enter, entered, jnp.where(inside & top_entry & drained, -1, inst))
+        leave = inside & top_entry & drained
+        new_inst = jnp.where(enter, entered, jnp.where(leave, -1, inst))
 
         node = jnp.where(done, NO_NODE, node)
         queue = jnp.where(done, 0, queue)
         tri_t = jnp.where(done, jnp.inf, tri_t)
 
-        # Children of the new node, tested with this iteration's ray: valid only where
-        # the lane stays in the same space (else the next iteration tests them).
+        # Children of the new node, tested in the space the lane is in now: the world
+        # ray where it has left its instance, else this iteration's ray. A top node
+        # reached with the instance's triangles still queued waits for them.
         is_internal = (node >= 0) & (node != NO_NODE)
         is_top = (node & TOP) != 0
         index = node & _INDEX
         b = self._node_rows(self.node_bounds, self.top_bounds, is_internal, is_top, index)
-        tested = is_internal & (new_inst == inst) & (is_top != inside)
-        near0 = child(ray, at, inside, [b[..., k] for k in range(6)], limit)
-        near1 = child(ray, at, inside, [b[..., k] for k in range(6, 12)], limit)
+        now_inside = new_inst >= 0
+        tested = is_internal & (is_top != now_inside)
+        ray = select_lanes(leave, lanes, ray)
+        near0 = child(ray, at, now_inside, [b[..., k] for k in range(6)], limit)
+        near1 = child(ray, at, now_inside, [b[..., k] for k in range(6, 12)], limit)
         return dict(node=node, inst=new_inst, near0=near0, near1=near1, tested=tested,
                     stack=stack, sp=sp, queue=queue, tri_t=tri_t, tri_code=tri_code), acc_state
 
