@@ -6,7 +6,6 @@ most points' votes come from a per-accelerator table of the rays' crossing count
 
 from __future__ import annotations
 
-from concurrent.futures import Future
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -23,7 +22,7 @@ from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from ..accel.instances import Instances
 from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, thread_pool, traversal_view
-from .._shapes import batch_bucket, pad_rows_with_last
+from .._shapes import batch_bucket
 from .solid_cells import (MAX_STEPS, SEGMENT_HITS, SolidCells, near_surface, segment_plan, solid_cells,
                           table_votes)
 
@@ -168,6 +167,8 @@ _CELLS: dict = {}
 # threads.
 MIN_SEGMENT_ROWS = 128
 MIN_RAY_ROWS = 32
+MIN_PLAN_ROWS = 256
+MIN_TABLE_ROWS = 4096
 
 
 def _side_by_side(calls):
@@ -181,14 +182,12 @@ def _side_by_side(calls):
     return list(thread_pool(num_threads()).map(run, calls))
 
 
-def _in_background(call):
-    """A future of :func:`_side_by_side`'s result of ``call``, run on a thread of its
-    own where there are several (else at once)."""
-    future = Future()
-    if num_threads() < 2:
-        future.set_result(_side_by_side([call])[0])
-        return future
-    return thread_pool(num_threads()).submit(lambda: _side_by_side([call])[0])
+def _padded_host(x: np.ndarray, rows: int) -> np.ndarray:
+    """Host ``x`` with its last row repeated up to ``rows`` rows (one transfer to the
+    device, at the call)."""
+    if x.shape[0] == rows:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], rows - x.shape[0], axis=0)])
 
 
 def _sliced(program, batch, min_rows: int) -> list:
@@ -202,9 +201,8 @@ def _sliced(program, batch, min_rows: int) -> list:
     calls = []
     for start in range(0, n, size):
         rows = min(size, n - start)
-        part = jax.tree_util.tree_map(lambda x: pad_rows_with_last(jnp.asarray(x[start:start + size]), size),
-                                      batch)
-        calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: x[:rows], program(part)))
+        part = jax.tree_util.tree_map(lambda x: _padded_host(x[start:start + size], size), batch)
+        calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[:rows], program(part)))
     return calls
 
 
@@ -255,19 +253,29 @@ def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, poo
 _segment_crossings_jit = jax.jit(_segment_crossings, static_argnames=("slots", "kernel", "pool_size"))
 
 
-@partial(jax.jit, static_argnames=("shape", "pool_size"))
-def _nearest_side(wrapped: WithNormals, points, surface, origin, size, shape, pool_size: int):
+@partial(jax.jit, static_argnames=("shape",))
+def _plan_rows(accel, points, directions, steps, counts, shadowed, surface, origin, size, limit, shape):
+    """:func:`~jaxcast.query.solid_cells.segment_plan` of ``points`` ``(M, 3)`` and
+    whether each may lie within twice the near-surface tolerance of a triangle (by
+    the triangles of its cell, :func:`~jaxcast.query.solid_cells.near_surface`;
+    ``surface`` the table's ``(surface_cells, surface_start, surface_rows,
+    triangles)``), in one program, every output row-first (``(M, ...)``) so that
+    slices of the points give slices of the rows."""
+    on_tol, _ = _tolerance(accel, points)
+    maybe = near_surface(points, 2 * on_tol, *surface, origin, size, shape)
+    own, one, one_far, one_base, own_far, own_base = segment_plan(
+        points, directions, steps, counts, shadowed, origin, size, limit, shape)
+    return (own.T, one.T, one_far.T, jnp.swapaxes(one_base, 0, 1), own_far.T, own_base.T, maybe)
+
+
+@partial(jax.jit, static_argnames=("pool_size",))
+def _nearest_side(wrapped: WithNormals, points, pool_size: int):
     """``(near, inside)`` of ``points`` ``(M, 3)``: the point is within the near-surface
     tolerance, and then the side of its nearest feature (as :func:`contains` decides
-    such points). Only points that may lie within twice the tolerance of a triangle
-    (by the triangles of their cells, :func:`~jaxcast.query.solid_cells.near_surface`;
-    ``surface`` the table's ``(surface_cells, surface_start, surface_rows,
-    triangles)``) look for their nearest feature; the others finish at once, not near."""
+    such points)."""
     eps = float(np.finfo(points.dtype).eps)
     on_tol, own = _tolerance(wrapped.accel, points)
-    maybe = near_surface(points, 2 * on_tol, *surface, origin, size, shape)
-    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, jnp.where(maybe, on_tol, -1),
-                            pool_size)
+    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, on_tol, pool_size)
     return sd < jnp.inf, sd <= 2 * eps * own
 
 
@@ -295,31 +303,28 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     dtype = values.dtype
     shape = tuple(int(x) for x in cells.shape)
     origin, size = cells.origin.astype(dtype), dtype.type(cells.size)
-    size_n = batch_bucket(n)
-    points = jnp.asarray(values)
-    inside, missing = table_votes(pad_rows_with_last(points, size_n), cells.counts, origin, size,
-                                  limit, shape)
-    inside = np.array(inside[:n])
-    rows = np.flatnonzero(np.asarray(missing)[:n])
+    votes = _side_by_side(_sliced(
+        lambda part: table_votes(part, cells.counts, origin, size, limit, shape), values, MIN_TABLE_ROWS))
+    inside = np.concatenate([v[0] for v in votes])
+    rows = np.flatnonzero(np.concatenate([v[1] for v in votes]))
     undecided = np.zeros(n, bool)
     if rows.size == 0:
         return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
-    # From here on only the points missing votes (``m`` of them).
+    # From here on only the points short of a majority (``m`` of them).
     m = rows.size
     host = values[rows]
-    size_m = batch_bucket(m)
     steps = (np.arange(1, MAX_STEPS + 1) * cells.size).astype(dtype)
     view = traversal_view(wrapped)
-    # The nearest feature's side of the points that may need it, beside the plan and
-    # the segments (it depends on neither).
     surface = (cells.surface_cells, cells.surface_start, cells.surface_rows, cells.triangles)
-    padded = pad_rows_with_last(jnp.asarray(host), size_m)
-    sides = _in_background(lambda: _nearest_side(view, padded, surface, origin, size, shape=shape,
-                                                          pool_size=pool_size))
-    plan = segment_plan(padded, jnp.asarray(dirs, dtype), steps,
-                        cells.counts, cells.shadowed, origin, size, limit, shape)
-    count, one, one_far, one_base, own_far, own_base = (
-        np.asarray(x)[:, :m] for x in plan)
+    directions_d = jnp.asarray(dirs, dtype)
+    plan = _side_by_side(_sliced(
+        lambda part: _plan_rows(view.accel, part, directions_d, steps, cells.counts, cells.shadowed,
+                                surface, origin, size, limit, shape=shape), host, MIN_PLAN_ROWS))
+    count, one, one_far, one_base, own_far, own_base, maybe = (
+        np.concatenate(x) for x in zip(*plan))
+    # Direction first: ``(D, M)`` (and ``(D, M, D)``).
+    count, one, one_far, own_far, own_base = count.T, one.T, one_far.T, own_far.T, own_base.T
+    one_base = np.swapaxes(one_base, 0, 1)
     free = (count >= 0) & (count < limit)
     odd = count % 2 == 1
     votes_in = np.sum(free & odd, axis=0)
@@ -330,8 +335,8 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     sel = np.flatnonzero(ok)
     far = one_far[first[sel], sel]
     base = one_base[first[sel], sel].astype(np.int64)
-    # Short of a majority without such a segment: casts its missing directions.
-    pending = np.flatnonzero(~ok & (2 * np.maximum(votes_in, votes_out) <= r))
+    # Without such a segment: casts its missing directions.
+    pending = np.flatnonzero(~ok)
     seg_far = np.where(free[:, pending], np.inf, own_far[:, pending].astype(np.float64))
     seg_base = np.where(free[:, pending], 0, own_base[:, pending]).astype(np.int64)
     # Every direction such a point may cast: short segments, and full rays where no
@@ -348,7 +353,16 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     program = partial(_segment_crossings_jit, view, slots=slots, kernel=kernel, pool_size=pool_size)
     calls = (_sliced(program, tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
              + _sliced(program, tuple(x[short:] for x in batch), MIN_RAY_ROWS))
-    outs = _side_by_side(calls)
+    # The nearest feature's side, beside the segments, of the points that may lie
+    # within twice the near-surface tolerance of a triangle.
+    near_rows = np.flatnonzero(maybe)
+    side_calls = _sliced(lambda part: _nearest_side(view, part, pool_size=pool_size), host[near_rows],
+                         MIN_RAY_ROWS)
+    outs = _side_by_side(calls + side_calls)
+    near, side = np.zeros(m, bool), np.zeros(m, bool)
+    if side_calls:
+        near[near_rows], side[near_rows] = (np.concatenate(x) for x in zip(*outs[len(calls):]))
+    outs = outs[:len(calls)]
     got = tuple(np.concatenate(x) for x in zip(*outs)) if outs else None
     crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)
     cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
@@ -397,7 +411,6 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
             votes_out[need] += ~f & (c % 2 == 0)
             retry[need] |= f
     decided = on_surface | (votes_in > votes_out)
-    near, side = (x[:m] for x in sides.result())
     use = cast & ~retry
     decided[use] = np.where(near[use], side[use], decided[use])
     inside[rows] = decided

@@ -363,16 +363,17 @@ def _cells_of(points, origin, size, shape):
 
 @partial(jax.jit, static_argnames=("shape",))
 def table_votes(points, counts, origin, size, limit, shape):
-    """``(inside, missing)`` ``(N,)`` of ``points`` ``(N, 3)`` from the table: the
+    """``(inside, short)`` ``(N,)`` of ``points`` ``(N, 3)`` from the table: the
     majority of the votes read from their cells' counts ``(cells, D)`` (known and
-    below ``limit``), and whether some vote is missing. Points beyond the grid are
-    outside, missing nothing."""
+    below ``limit``), and whether those votes fall short of a majority (the point
+    needs rays). Points beyond the grid are outside, short of nothing."""
     flat, in_grid = _cells_of(points, origin, size, shape)
     count = counts[flat].astype(jnp.int32)
     free = (count >= 0) & (count < limit)
     votes_in = jnp.sum(free & (count % 2 == 1), axis=1)
+    votes_out = jnp.sum(free & (count % 2 == 0), axis=1)
     inside = in_grid & (2 * votes_in > counts.shape[1])
-    return inside, in_grid & ~jnp.all(free, axis=1)
+    return inside, in_grid & (2 * jnp.maximum(votes_in, votes_out) <= counts.shape[1])
 
 
 @partial(jax.jit, static_argnames=("shape",))
