@@ -329,14 +329,30 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     odd = count % 2 == 1
     votes_in = np.sum(free & odd, axis=0)
     votes_out = np.sum(free & ~odd, axis=0)
+    # The nearest feature's side of the points that may lie within twice the
+    # near-surface tolerance of a triangle: it decides those within the tolerance,
+    # whatever their rays say. Many: first, so that those cast nothing; few: beside
+    # the segments.
+    near_rows = np.flatnonzero(maybe)
+    side_calls = _sliced(lambda part: _nearest_side(view, part, pool_size=pool_size), host[near_rows],
+                         MIN_RAY_ROWS)
+    near, side = np.zeros(m, bool), np.zeros(m, bool)
+
+    def take_sides(outs):
+        if outs:
+            near[near_rows], side[near_rows] = (np.concatenate(x) for x in zip(*outs))
+
+    if near_rows.size >= MIN_SEGMENT_ROWS:
+        take_sides(_side_by_side(side_calls))
+        side_calls = []
     # The first direction whose segment crosses no shadow.
     ok = one.any(axis=0)
     first = np.argmax(one, axis=0)
-    sel = np.flatnonzero(ok)
+    sel = np.flatnonzero(ok & ~near)
     far = one_far[first[sel], sel]
     base = one_base[first[sel], sel].astype(np.int64)
     # Without such a segment: casts its missing directions.
-    pending = np.flatnonzero(~ok)
+    pending = np.flatnonzero(~ok & ~near)
     seg_far = np.where(free[:, pending], np.inf, own_far[:, pending].astype(np.float64))
     seg_base = np.where(free[:, pending], 0, own_base[:, pending]).astype(np.int64)
     # Every direction such a point may cast: short segments, and full rays where no
@@ -353,19 +369,11 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     program = partial(_segment_crossings_jit, view, slots=slots, kernel=kernel, pool_size=pool_size)
     calls = (_sliced(program, tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
              + _sliced(program, tuple(x[short:] for x in batch), MIN_RAY_ROWS))
-    # The nearest feature's side, beside the segments, of the points that may lie
-    # within twice the near-surface tolerance of a triangle.
-    near_rows = np.flatnonzero(maybe)
-    side_calls = _sliced(lambda part: _nearest_side(view, part, pool_size=pool_size), host[near_rows],
-                         MIN_RAY_ROWS)
     outs = _side_by_side(calls + side_calls)
-    near, side = np.zeros(m, bool), np.zeros(m, bool)
-    if side_calls:
-        near[near_rows], side[near_rows] = (np.concatenate(x) for x in zip(*outs[len(calls):]))
+    take_sides(outs[len(calls):])
     outs = outs[:len(calls)]
     got = tuple(np.concatenate(x) for x in zip(*outs)) if outs else None
     crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)
-    cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
     on_surface = np.zeros(m, bool)
     retry = np.zeros(m, bool)
     if got is not None:
@@ -373,7 +381,6 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     if sel.size:
         c, f = crossings[:sel.size], full[:sel.size]
         retry[sel] |= f
-        cast[sel] = True
         on_surface[sel] |= hit_surface[:sel.size]
         total = c[:, None] + base
         valid = ~f[:, None] & (total < limit)
@@ -403,16 +410,13 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
             free[j, need] = True
             f = full[row]
             retry[need] |= f
-            cast[need] = True
             on_surface[need] |= hit_surface[row]
             c = crossings[row] + seg_base[j, at]
             f = f | (c >= limit)
             votes_in[need] += ~f & (c % 2 == 1)
             votes_out[need] += ~f & (c % 2 == 0)
             retry[need] |= f
-    decided = on_surface | (votes_in > votes_out)
-    use = cast & ~retry
-    decided[use] = np.where(near[use], side[use], decided[use])
+    decided = np.where(near, side, on_surface | (votes_in > votes_out))
     inside[rows] = decided
     full_rows = rows[retry]
     if full_rows.size:
