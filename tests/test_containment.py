@@ -66,6 +66,19 @@ def test_table_cavity_is_outside_and_far_points_are_free():
     known = np.all(np.asarray(cells.counts)[flat] >= 0, axis=1)
     assert known[in_grid].mean() > 0.7  # most points need no ray at all
     _check_near_surface(tm, bvh, cells, rng)
+    # Points on the walls and 1e-6 of the diagonal either side of them (within the
+    # near-surface tolerance: the nearest feature's side decides; many of them, so it
+    # runs before the segments): on the surface or inside the wall is inside.
+    wall = rng.choice([0.5, 1.0], 300)[:, None]
+    on = rng.uniform(-0.45, 0.45, (300, 3)) * 2 * wall
+    axis = rng.integers(0, 3, 300)
+    on[np.arange(300), axis] = wall[:, 0] * rng.choice([-1.0, 1.0], 300)
+    step = 1e-6 * np.sqrt(12.0) * np.sign(on[np.arange(300), axis])
+    points = np.concatenate([on + k * step[:, None] * np.eye(3)[axis] for k in (-1, 0, 1)]).astype(np.float32)
+    radius = np.abs(points.astype(np.float64)).max(axis=1)
+    truth = (radius <= 1.0) & (radius >= 0.5)
+    assert 0 < truth.mean() < 1
+    np.testing.assert_array_equal(np.asarray(jc.contains(bvh, points, table=True)), truth)
 
 
 def _check_near_surface(tm, bvh, cells, rng):

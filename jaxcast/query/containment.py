@@ -284,19 +284,22 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     """Eager containment by the table (module :mod:`jaxcast.query.solid_cells`) of host
     points ``values`` (in the compute dtype): each of a point's three votes is read
     from its cell where the cell's count for that direction is known (and below
-    ``max_hits // 2``), in one program over all points. A point missing votes casts
-    one short segment to a cell known in every direction, which gives all three where
-    it crosses no shadow; else the missing votes are cast one direction at a time
-    (short segments to known cells, full rays where none is near), only as many as
-    the majority needs. Points whose rays fill their slots take three full rays.
+    ``max_hits // 2``), in one program over all points (sliced over the threads,
+    :func:`num_threads`, as every later stage). Only points whose known votes fall
+    short of a majority go on: one program plans their segments and tests which
+    may lie within twice the near-surface tolerance of a triangle. Those take the
+    side of their nearest feature, which decides them whatever their rays say: when
+    they are many, before the segments, and they cast none; when few, beside the
+    segments. Each other point casts one short segment to a cell known in every
+    direction, which gives all three votes where it crosses no shadow; else its
+    missing votes are cast one direction at a time (short segments to known cells,
+    full rays where none is near), only as many as the majority needs. Points whose
+    rays fill their slots take three full rays.
 
     Which segments a point may need is known before any is cast (a point with a
     shadow-free segment gets all its votes from it), so every segment and full ray
-    is cast at once, in slices over the threads (:func:`num_threads`), while the
-    nearest-feature side of the points missing votes (only those that may lie within
-    the near-surface tolerance traverse) runs beside the plan and the segments; the
-    rounds then take the results in order, and a segment a point did not need is
-    unused."""
+    is cast at once; the rounds then take the results in order, and a segment a
+    point did not need is unused."""
     n, r = values.shape[0], CONTAINS_DIRECTIONS.shape[0]
     dirs = _unit_directions()
     limit = max_hits // 2
