@@ -6,7 +6,6 @@ most points' votes come from a per-accelerator table of the rays' crossing count
 
 from __future__ import annotations
 
-from concurrent.futures import Future
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -23,7 +22,7 @@ from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from ..accel.instances import Instances
 from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, thread_pool, traversal_view
-from .._shapes import batch_bucket, pad_rows_with_last
+from .._shapes import batch_bucket
 from .solid_cells import (MAX_STEPS, SEGMENT_HITS, SolidCells, near_surface, segment_plan, solid_cells,
                           table_votes)
 
@@ -168,6 +167,8 @@ _CELLS: dict = {}
 # threads.
 MIN_SEGMENT_ROWS = 128
 MIN_RAY_ROWS = 32
+MIN_PLAN_ROWS = 256
+MIN_TABLE_ROWS = 4096
 
 
 def _side_by_side(calls):
@@ -181,14 +182,12 @@ def _side_by_side(calls):
     return list(thread_pool(num_threads()).map(run, calls))
 
 
-def _in_background(call):
-    """A future of :func:`_side_by_side`'s result of ``call``, run on a thread of its
-    own where there are several (else at once)."""
-    future = Future()
-    if num_threads() < 2:
-        future.set_result(_side_by_side([call])[0])
-        return future
-    return thread_pool(num_threads()).submit(lambda: _side_by_side([call])[0])
+def _padded_host(x: np.ndarray, rows: int) -> np.ndarray:
+    """Host ``x`` with its last row repeated up to ``rows`` rows (one transfer to the
+    device, at the call)."""
+    if x.shape[0] == rows:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], rows - x.shape[0], axis=0)])
 
 
 def _sliced(program, batch, min_rows: int) -> list:
@@ -202,9 +201,8 @@ def _sliced(program, batch, min_rows: int) -> list:
     calls = []
     for start in range(0, n, size):
         rows = min(size, n - start)
-        part = jax.tree_util.tree_map(lambda x: pad_rows_with_last(jnp.asarray(x[start:start + size]), size),
-                                      batch)
-        calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: x[:rows], program(part)))
+        part = jax.tree_util.tree_map(lambda x: _padded_host(x[start:start + size], size), batch)
+        calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[:rows], program(part)))
     return calls
 
 
@@ -255,19 +253,29 @@ def _segment_crossings(wrapped: WithNormals, batch, slots: int, kernel: str, poo
 _segment_crossings_jit = jax.jit(_segment_crossings, static_argnames=("slots", "kernel", "pool_size"))
 
 
-@partial(jax.jit, static_argnames=("shape", "pool_size"))
-def _nearest_side(wrapped: WithNormals, points, surface, origin, size, shape, pool_size: int):
+@partial(jax.jit, static_argnames=("shape",))
+def _plan_rows(accel, points, directions, steps, counts, shadowed, surface, origin, size, limit, shape):
+    """:func:`~jaxcast.query.solid_cells.segment_plan` of ``points`` ``(M, 3)`` and
+    whether each may lie within twice the near-surface tolerance of a triangle (by
+    the triangles of its cell, :func:`~jaxcast.query.solid_cells.near_surface`;
+    ``surface`` the table's ``(surface_cells, surface_start, surface_rows,
+    triangles)``), in one program, every output row-first (``(M, ...)``) so that
+    slices of the points give slices of the rows."""
+    on_tol, _ = _tolerance(accel, points)
+    maybe = near_surface(points, 2 * on_tol, *surface, origin, size, shape)
+    own, one, one_far, one_base, own_far, own_base = segment_plan(
+        points, directions, steps, counts, shadowed, origin, size, limit, shape)
+    return (own.T, one.T, one_far.T, jnp.swapaxes(one_base, 0, 1), own_far.T, own_base.T, maybe)
+
+
+@partial(jax.jit, static_argnames=("pool_size",))
+def _nearest_side(wrapped: WithNormals, points, pool_size: int):
     """``(near, inside)`` of ``points`` ``(M, 3)``: the point is within the near-surface
     tolerance, and then the side of its nearest feature (as :func:`contains` decides
-    such points). Only points that may lie within twice the tolerance of a triangle
-    (by the triangles of their cells, :func:`~jaxcast.query.solid_cells.near_surface`;
-    ``surface`` the table's ``(surface_cells, surface_start, surface_rows,
-    triangles)``) look for their nearest feature; the others finish at once, not near."""
+    such points)."""
     eps = float(np.finfo(points.dtype).eps)
     on_tol, own = _tolerance(wrapped.accel, points)
-    maybe = near_surface(points, 2 * on_tol, *surface, origin, size, shape)
-    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, jnp.where(maybe, on_tol, -1),
-                            pool_size)
+    sd = signed_distance_of(wrapped.accel, wrapped.normals, points, on_tol, pool_size)
     return sd < jnp.inf, sd <= 2 * eps * own
 
 
@@ -276,62 +284,78 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     """Eager containment by the table (module :mod:`jaxcast.query.solid_cells`) of host
     points ``values`` (in the compute dtype): each of a point's three votes is read
     from its cell where the cell's count for that direction is known (and below
-    ``max_hits // 2``), in one program over all points. A point missing votes casts
-    one short segment to a cell known in every direction, which gives all three where
-    it crosses no shadow; else the missing votes are cast one direction at a time
-    (short segments to known cells, full rays where none is near), only as many as
-    the majority needs. Points whose rays fill their slots take three full rays.
+    ``max_hits // 2``), in one program over all points (sliced over the threads,
+    :func:`num_threads`, as every later stage). Only points whose known votes fall
+    short of a majority go on: one program plans their segments and tests which
+    may lie within twice the near-surface tolerance of a triangle. Those take the
+    side of their nearest feature, which decides them whatever their rays say: when
+    they are many, before the segments, and they cast none; when few, beside the
+    segments. Each other point casts one short segment to a cell known in every
+    direction, which gives all three votes where it crosses no shadow; else its
+    missing votes are cast one direction at a time (short segments to known cells,
+    full rays where none is near), only as many as the majority needs. Points whose
+    rays fill their slots take three full rays.
 
     Which segments a point may need is known before any is cast (a point with a
     shadow-free segment gets all its votes from it), so every segment and full ray
-    is cast at once, in slices over the threads (:func:`num_threads`), while the
-    nearest-feature side of the points missing votes (only those that may lie within
-    the near-surface tolerance traverse) runs beside the plan and the segments; the
-    rounds then take the results in order, and a segment a point did not need is
-    unused."""
+    is cast at once; the rounds then take the results in order, and a segment a
+    point did not need is unused."""
     n, r = values.shape[0], CONTAINS_DIRECTIONS.shape[0]
     dirs = _unit_directions()
     limit = max_hits // 2
     dtype = values.dtype
     shape = tuple(int(x) for x in cells.shape)
     origin, size = cells.origin.astype(dtype), dtype.type(cells.size)
-    size_n = batch_bucket(n)
-    points = jnp.asarray(values)
-    inside, missing = table_votes(pad_rows_with_last(points, size_n), cells.counts, origin, size,
-                                  limit, shape)
-    inside = np.array(inside[:n])
-    rows = np.flatnonzero(np.asarray(missing)[:n])
+    votes = _side_by_side(_sliced(
+        lambda part: table_votes(part, cells.counts, origin, size, limit, shape), values, MIN_TABLE_ROWS))
+    inside = np.concatenate([v[0] for v in votes])
+    rows = np.flatnonzero(np.concatenate([v[1] for v in votes]))
     undecided = np.zeros(n, bool)
     if rows.size == 0:
         return Containment(inside=jnp.asarray(inside), undecided=jnp.asarray(undecided))
-    # From here on only the points missing votes (``m`` of them).
+    # From here on only the points short of a majority (``m`` of them).
     m = rows.size
     host = values[rows]
-    size_m = batch_bucket(m)
     steps = (np.arange(1, MAX_STEPS + 1) * cells.size).astype(dtype)
     view = traversal_view(wrapped)
-    # The nearest feature's side of the points that may need it, beside the plan and
-    # the segments (it depends on neither).
     surface = (cells.surface_cells, cells.surface_start, cells.surface_rows, cells.triangles)
-    padded = pad_rows_with_last(jnp.asarray(host), size_m)
-    sides = _in_background(lambda: _nearest_side(view, padded, surface, origin, size, shape=shape,
-                                                          pool_size=pool_size))
-    plan = segment_plan(padded, jnp.asarray(dirs, dtype), steps,
-                        cells.counts, cells.shadowed, origin, size, limit, shape)
-    count, one, one_far, one_base, own_far, own_base = (
-        np.asarray(x)[:, :m] for x in plan)
+    directions_d = jnp.asarray(dirs, dtype)
+    plan = _side_by_side(_sliced(
+        lambda part: _plan_rows(view.accel, part, directions_d, steps, cells.counts, cells.shadowed,
+                                surface, origin, size, limit, shape=shape), host, MIN_PLAN_ROWS))
+    count, one, one_far, one_base, own_far, own_base, maybe = (
+        np.concatenate(x) for x in zip(*plan))
+    # Direction first: ``(D, M)`` (and ``(D, M, D)``).
+    count, one, one_far, own_far, own_base = count.T, one.T, one_far.T, own_far.T, own_base.T
+    one_base = np.swapaxes(one_base, 0, 1)
     free = (count >= 0) & (count < limit)
     odd = count % 2 == 1
     votes_in = np.sum(free & odd, axis=0)
     votes_out = np.sum(free & ~odd, axis=0)
+    # The nearest feature's side of the points that may lie within twice the
+    # near-surface tolerance of a triangle: it decides those within the tolerance,
+    # whatever their rays say. Many: first, so that those cast nothing; few: beside
+    # the segments.
+    near_rows = np.flatnonzero(maybe)
+    side_calls = _sliced(lambda part: _nearest_side(view, part, pool_size=pool_size), host[near_rows],
+                         MIN_RAY_ROWS)
+    near, side = np.zeros(m, bool), np.zeros(m, bool)
+
+    def take_sides(outs):
+        if outs:
+            near[near_rows], side[near_rows] = (np.concatenate(x) for x in zip(*outs))
+
+    if near_rows.size >= MIN_SEGMENT_ROWS:
+        take_sides(_side_by_side(side_calls))
+        side_calls = []
     # The first direction whose segment crosses no shadow.
     ok = one.any(axis=0)
     first = np.argmax(one, axis=0)
-    sel = np.flatnonzero(ok)
+    sel = np.flatnonzero(ok & ~near)
     far = one_far[first[sel], sel]
     base = one_base[first[sel], sel].astype(np.int64)
-    # Short of a majority without such a segment: casts its missing directions.
-    pending = np.flatnonzero(~ok & (2 * np.maximum(votes_in, votes_out) <= r))
+    # Without such a segment: casts its missing directions.
+    pending = np.flatnonzero(~ok & ~near)
     seg_far = np.where(free[:, pending], np.inf, own_far[:, pending].astype(np.float64))
     seg_base = np.where(free[:, pending], 0, own_base[:, pending]).astype(np.int64)
     # Every direction such a point may cast: short segments, and full rays where no
@@ -348,10 +372,11 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     program = partial(_segment_crossings_jit, view, slots=slots, kernel=kernel, pool_size=pool_size)
     calls = (_sliced(program, tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
              + _sliced(program, tuple(x[short:] for x in batch), MIN_RAY_ROWS))
-    outs = _side_by_side(calls)
+    outs = _side_by_side(calls + side_calls)
+    take_sides(outs[len(calls):])
+    outs = outs[:len(calls)]
     got = tuple(np.concatenate(x) for x in zip(*outs)) if outs else None
     crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)
-    cast = np.zeros(m, bool)  # cast a ray: check the nearest feature's side too
     on_surface = np.zeros(m, bool)
     retry = np.zeros(m, bool)
     if got is not None:
@@ -359,7 +384,6 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     if sel.size:
         c, f = crossings[:sel.size], full[:sel.size]
         retry[sel] |= f
-        cast[sel] = True
         on_surface[sel] |= hit_surface[:sel.size]
         total = c[:, None] + base
         valid = ~f[:, None] & (total < limit)
@@ -389,17 +413,13 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
             free[j, need] = True
             f = full[row]
             retry[need] |= f
-            cast[need] = True
             on_surface[need] |= hit_surface[row]
             c = crossings[row] + seg_base[j, at]
             f = f | (c >= limit)
             votes_in[need] += ~f & (c % 2 == 1)
             votes_out[need] += ~f & (c % 2 == 0)
             retry[need] |= f
-    decided = on_surface | (votes_in > votes_out)
-    near, side = (x[:m] for x in sides.result())
-    use = cast & ~retry
-    decided[use] = np.where(near[use], side[use], decided[use])
+    decided = np.where(near, side, on_surface | (votes_in > votes_out))
     inside[rows] = decided
     full_rows = rows[retry]
     if full_rows.size:
