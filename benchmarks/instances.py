@@ -69,7 +69,10 @@ def grid_positions(n: int, spacing: float) -> np.ndarray:
     return np.concatenate([ij * spacing, np.zeros((n, 1))], axis=1)
 
 
-def part_a(args, jc, jax):
+def scene_a(args, jc):
+    """(a)'s scene: 100 Spot instances at random affine transforms on a grid, as
+    ``(instances, flattened BVH, first row of each instance in it, {name: (o, d)})``
+    with the camera and random rays."""
     from jaxcast.geometry import default_scene_path
 
     mesh = jc.load(default_scene_path())
@@ -79,11 +82,16 @@ def part_a(args, jc, jax):
     transforms[:, :3, 3] = grid_positions(m, 1.6) + rng.uniform(-0.2, 0.2, (m, 3))
     inst = jc.Instances.build([mesh], np.zeros(m, int), transforms)
     v, f, first = flattened([mesh], np.zeros(m, int), transforms)
-    flat = jc.BVH.build(jc.Mesh(v, f))
     scene = jc.Mesh(v, f)
+    rays = {"camera": camera_rays(scene, args.size, args.size, view=(0.3, -0.6, 0.8)),
+            "random": random_rays(scene, args.size * args.size)}
+    return inst, jc.BVH.build(scene), first, rays
+
+
+def part_a(args, jc, jax):
+    inst, flat, first, ray_sets = scene_a(args, jc)
     results = {}
-    for name, (o, d) in (("camera", camera_rays(scene, args.size, args.size, view=(0.3, -0.6, 0.8))),
-                         ("random", random_rays(scene, args.size * args.size))):
+    for name, (o, d) in ray_sets.items():
         rays = jc.Rays(o, d)
         hi = jax.block_until_ready(jc.closest_hit(inst, rays))
         hf = jax.block_until_ready(jc.closest_hit(flat, rays))
@@ -144,19 +152,8 @@ def traversal_counts(accel, rays, jax):
 
 def part_counts(args, jc, jax):
     """(a)'s scene and rays: traversal steps and instance entries per ray."""
-    from jaxcast.geometry import default_scene_path
-
-    mesh = jc.load(default_scene_path())
-    rng = np.random.default_rng(0)
-    m = 100
-    transforms = random_affine(rng, m)
-    transforms[:, :3, 3] = grid_positions(m, 1.6) + rng.uniform(-0.2, 0.2, (m, 3))
-    inst = jc.Instances.build([mesh], np.zeros(m, int), transforms)
-    v, f, _ = flattened([mesh], np.zeros(m, int), transforms)
-    flat = jc.BVH.build(jc.Mesh(v, f))
-    scene = jc.Mesh(v, f)
-    for name, (o, d) in (("camera", camera_rays(scene, args.size, args.size, view=(0.3, -0.6, 0.8))),
-                         ("random", random_rays(scene, args.size * args.size))):
+    inst, flat, _, ray_sets = scene_a(args, jc)
+    for name, (o, d) in ray_sets.items():
         rays = jc.Rays(o, d)
         steps_i, entries = traversal_counts(inst, rays, jax)
         steps_f, _ = traversal_counts(flat, rays, jax)
