@@ -46,8 +46,8 @@ from ._pytree import pytree_dataclass
 
 __all__ = ["KERNELS", "RayLanes", "prepare_lanes", "ray_box", "intersect", "gamma", "slab_widening",
            "widen_boxes", "check_kernel", "PointLanes", "point_box_distance2",
-           "closest_point_on_triangle", "closest_point_on_rows", "closest_point_smooth", "FEATURE_FACE", "FEATURE_EDGES",
-           "FEATURE_VERTICES", "FEATURE_COUNT"]
+           "closest_point_on_triangle", "closest_point_on_rows", "closest_point_smooth",
+           "FEATURE_FACE", "FEATURE_EDGES", "FEATURE_VERTICES", "FEATURE_COUNT"]
 
 KERNELS = ("watertight", "moller")
 
@@ -159,12 +159,7 @@ def _edge(p, q, r, s):
 
 
 def _moller(r: RayLanes, coords: jax.Array, row: jax.Array, t_limit):
-    return closest_point_on_rows(p, coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds"))
-
-
-def closest_point_on_rows(p: PointLanes, rows: jax.Array):
-    """:func:`closest_point_on_triangle` of each lane's own triangle, ``rows`` ``(N, 9)``
-    its coordinates (already gathered)."""
+    rows = coords.at[row.astype(jnp.uint32)].get(mode="promise_in_bounds")
     v0x, v0y, v0z, v1x, v1y, v1z, v2x, v2y, v2z = (rows[..., k] for k in range(9))
     e1x, e1y, e1z = v1x - v0x, v1y - v0y, v1z - v0z
     e2x, e2y, e2z = v2x - v0x, v2y - v0y, v2z - v0z
