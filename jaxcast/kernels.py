@@ -412,41 +412,37 @@ def closest_point_smooth(points: jax.Array, tri: jax.Array, feature: jax.Array):
 
     Returns ``(r, u, v)``: ``r = q - point`` ``(N, 3)`` and the barycentrics of ``q``.
     """
-    # Over x, y, z component arrays: XLA CPU runs (N, 3) arrays' short minor axis
-    # element by element.
-    p = tuple(points[:, k] for k in range(3))
-    verts = tuple(tuple(tri[:, 3 * i + k] for k in range(3)) for i in range(3))
-    rel = tuple(tuple(x[k] - p[k] for k in range(3)) for x in verts)
+    v0, v1, v2 = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
+    verts = (v0, v1, v2)
+    rel = tuple(x - points for x in verts)
 
-    def sub(x, y):
-        return tuple(x[k] - y[k] for k in range(3))
+    def dot(x, y):
+        return jnp.sum(x * y, axis=-1)
 
-    def cross(x, y):
-        return (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
-
-    v0, v1, v2 = verts
     # Face: r = n (n . a) / |n|^2; barycentrics as signed sub-triangle areas (see
     # closest_point_on_triangle).
-    n = cross(sub(v1, v0), sub(v2, v0))
-    nn = _dot3(n, n)
-    inv = 1 / jnp.where(nn > 0, nn, 1)
-    s = _dot3(n, rel[0]) * inv
-    r = tuple(n[k] * s for k in range(3))
-    u = _dot3(cross(sub(v0, v2), n), rel[2]) * inv
-    v = _dot3(cross(sub(v1, v0), n), rel[0]) * inv
-    zero = jnp.zeros_like(s)
+    n = jnp.cross(v1 - v0, v2 - v0)
+    nn = dot(n, n)
+    ok = nn > 0
+    inv = 1 / jnp.where(ok, nn, 1)
+    s = dot(n, rel[0]) * inv
+    r_face = n * s[:, None]
+    fu = dot(jnp.cross(v0 - v2, n), rel[2]) * inv
+    fv = dot(jnp.cross(v1 - v0, n), rel[0]) * inv
+    r, u, v = r_face, fu, fv
     for k in range(3):
-        s0, e = rel[k], sub(verts[(k + 1) % 3], verts[k])
-        ee = _dot3(e, e)
-        t = -_dot3(s0, e) / jnp.where(ee > 0, ee, 1)
-        eu = (t, 1 - t, zero)[k]
-        ev = (zero, t, 1 - t)[k]
+        s0, e = rel[k], verts[(k + 1) % 3] - verts[k]
+        ee = dot(e, e)
+        t = -dot(s0, e) / jnp.where(ee > 0, ee, 1)
+        r_edge = s0 + t[:, None] * e
+        eu = (t, 1 - t, jnp.zeros_like(t))[k]
+        ev = (jnp.zeros_like(t), t, 1 - t)[k]
         on = feature == FEATURE_EDGES[k]
-        r = tuple(jnp.where(on, s0[i] + t * e[i], r[i]) for i in range(3))
+        r = jnp.where(on[:, None], r_edge, r)
         u, v = jnp.where(on, eu, u), jnp.where(on, ev, v)
     for k in range(3):
         on = feature == FEATURE_VERTICES[k]
-        r = tuple(jnp.where(on, rel[k][i], r[i]) for i in range(3))
+        r = jnp.where(on[:, None], rel[k], r)
         u = jnp.where(on, float(k == 1), u)
         v = jnp.where(on, float(k == 2), v)
-    return jnp.stack(r, axis=-1), u, v
+    return r, u, v

@@ -230,11 +230,7 @@ def test_contains_outside_points_closer_than_the_ray_tolerance_of_a_scan():
 def test_signed_distance_magnitude_and_open_meshes(fandisk_tm, fandisk_bvh):
     points = _mixed_points(fandisk_tm, np.random.default_rng(7))
     sd = np.asarray(jc.signed_distance(fandisk_bvh, points))
-    # The same nearest point, to the rounding of two programs XLA compiles apart (with
-    # fused multiply-adds each contracts its own way): a few ulps, or 1e-7 of the
-    # diagonal for points on the surface.
-    np.testing.assert_allclose(np.abs(sd), np.asarray(jc.distance(fandisk_bvh, points)),
-                               rtol=5e-7, atol=1e-7 * _diag(fandisk_tm))
+    np.testing.assert_array_equal(np.abs(sd), np.asarray(jc.distance(fandisk_bvh, points)))
     # An open mesh (one square): the side of its faces.
     square = jc.BVH.build(jc.Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32),
                                   np.array([[0, 1, 2], [0, 2, 3]])))
