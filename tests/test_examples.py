@@ -7,6 +7,7 @@ import os
 import re
 
 import numpy as np
+import pytest
 import trimesh
 from PIL import Image
 
@@ -40,7 +41,10 @@ def test_depth_from_calibration_example(tmp_path):
     assert np.asarray(Image.open(out / "depth_preview.png")).shape == (24, 32)
 
 
+@pytest.mark.slow  # 30-40 s of compiles; the gradients it relies on run in the default suite
 def test_fit_silhouette_example(tmp_path):
+    """The pose fit moves toward the target with edge samples and stalls without them
+    (``pytest -m slow``)."""
     import json
 
     out = tmp_path / "silhouette"
