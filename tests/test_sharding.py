@@ -12,7 +12,7 @@ import textwrap
 
 import pytest
 
-SETUP = textwrap.dedent("""
+SCRIPT = textwrap.dedent("""
     import numpy as np, jax, jax.numpy as jnp, trimesh
     import jaxcast as jc
     assert len(jax.devices()) == 2, jax.devices()
@@ -21,13 +21,10 @@ SETUP = textwrap.dedent("""
     rng = np.random.default_rng(0)
     o = (rng.normal(size=(512, 3)) * 3).astype(np.float32)
     d = (rng.normal(size=(512, 3)) * 0.5 - o).astype(np.float32)
-    mesh = jax.make_mesh((2,), ("rays",))
-    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rays"))
-""")
-
-SCRIPT = SETUP + textwrap.dedent("""
     single = jc.closest_hit(bvh, jc.Rays(o, d))
     single_any = jc.any_hit(bvh, jc.Rays(o, d))
+    mesh = jax.make_mesh((2,), ("rays",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("rays"))
     rays = jax.device_put(jc.Rays(o, d), spec)
     sharded = jc.closest_hit(bvh, rays)
     assert sharded.t.sharding.is_equivalent_to(spec, 1), sharded.t.sharding
@@ -49,6 +46,17 @@ SCRIPT = SETUP + textwrap.dedent("""
     odd = jax.device_put(jc.Rays(o[:510], d[:510]), spec)
     np.testing.assert_array_equal(np.asarray(jc.closest_hit(bvh, odd).prim), np.asarray(single.prim[:510]))
 
+    # Gradients through traced sharded rays: one program that XLA partitions (Auto axes).
+    auto = jax.make_mesh((2,), ("rays",), axis_types=(jax.sharding.AxisType.Auto,))
+    auto_spec = jax.sharding.NamedSharding(auto, jax.sharding.PartitionSpec("rays"))
+    def depth(origins):
+        t = jc.closest_hit(bvh, jc.Rays(origins, d)).t
+        return jnp.where(t < jnp.inf, t, 0).sum()
+    grad = np.asarray(jax.grad(depth)(o))
+    assert np.isfinite(grad).all() and (np.abs(grad).sum(axis=1) > 0).sum() > 50
+    np.testing.assert_allclose(np.asarray(jax.grad(depth)(jax.device_put(o, auto_spec))), grad,
+                               rtol=1e-6)
+
     # Traced rays on make_mesh's default Explicit axes go through shard_map (XLA would
     # not partition the gathers): inside a caller's jit, and under grad (which JAX runs
     # on explicit shardings only inside jax.set_mesh).
@@ -61,6 +69,10 @@ SCRIPT = SETUP + textwrap.dedent("""
     # sharding constraint (a tracer cannot be asked for its sharding).
     by_accel = jax.jit(lambda b: jc.closest_hit(b, rays).t)(bvh)
     np.testing.assert_array_equal(np.asarray(by_accel), np.asarray(single.t))
+    with jax.set_mesh(mesh):
+        explicit_grad = jax.grad(depth)(jax.device_put(o, spec))
+    np.testing.assert_allclose(np.asarray(explicit_grad), grad, rtol=1e-6)
+
     # Sharded points: the broadcast max_distance joins their split (shard_map takes
     # every leaf split the same way), and answers equal one device's.
     pts = (rng.normal(size=(512, 3)) * 1.5).astype(np.float32)
@@ -75,25 +87,6 @@ SCRIPT = SETUP + textwrap.dedent("""
     assert (np.asarray(near.prim) >= 0).all()
     np.testing.assert_array_equal(np.asarray(jc.signed_distance(bvh, spts)),
                                   np.asarray(jc.signed_distance(bvh, pts)))
-    print("SHARDED_OK")
-""")
-
-# Gradients through sharded rays (compile-heavy: run with -m slow).
-GRADIENTS = SETUP + textwrap.dedent("""
-    # Gradients through traced sharded rays: one program that XLA partitions (Auto axes).
-    auto = jax.make_mesh((2,), ("rays",), axis_types=(jax.sharding.AxisType.Auto,))
-    auto_spec = jax.sharding.NamedSharding(auto, jax.sharding.PartitionSpec("rays"))
-    def depth(origins):
-        t = jc.closest_hit(bvh, jc.Rays(origins, d)).t
-        return jnp.where(t < jnp.inf, t, 0).sum()
-    grad = np.asarray(jax.grad(depth)(o))
-    assert np.isfinite(grad).all() and (np.abs(grad).sum(axis=1) > 0).sum() > 50
-    np.testing.assert_allclose(np.asarray(jax.grad(depth)(jax.device_put(o, auto_spec))), grad,
-                               rtol=1e-6)
-
-    with jax.set_mesh(mesh):
-        explicit_grad = jax.grad(depth)(jax.device_put(o, spec))
-    np.testing.assert_allclose(np.asarray(explicit_grad), grad, rtol=1e-6)
     print("SHARDED_OK")
 """)
 
@@ -122,25 +115,15 @@ PROCESS = textwrap.dedent("""
 """)
 
 
-def _on_two_devices(script: str) -> None:
+@pytest.mark.xla_numerics
+def test_sharded_rays_and_points_match_single_device():
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
     env["JAX_PLATFORMS"] = "cpu"
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "SHARDED_OK" in out.stdout
-
-
-@pytest.mark.xla_numerics
-def test_sharded_rays_and_points_match_single_device():
-    _on_two_devices(SCRIPT)
-
-
-@pytest.mark.slow
-@pytest.mark.xla_numerics
-def test_gradients_through_sharded_rays_match_single_device():
-    _on_two_devices(GRADIENTS)
 
 
 @pytest.mark.slow
