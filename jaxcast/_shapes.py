@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["SMALLEST_TABLE", "batch_bucket", "chunk_rows", "bucket", "table_bucket", "stack_bucket",
            "pad_rows", "pad_rows_with_last"]
@@ -64,7 +65,9 @@ def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:
 
 
 def pad_rows_with_last(x: jax.Array, rows: int) -> jax.Array:
-    """``x`` with its last row repeated up to ``rows`` rows."""
+    """``x`` with its last row repeated up to ``rows`` rows; a NumPy ``x`` stays on the
+    host (one transfer to the device, when a program takes it)."""
     if rows == x.shape[0]:
         return x
-    return jnp.concatenate([x, jnp.repeat(x[-1:], rows - x.shape[0], axis=0)])
+    xp = np if isinstance(x, np.ndarray) else jnp
+    return xp.concatenate([x, xp.repeat(x[-1:], rows - x.shape[0], axis=0)])

@@ -22,7 +22,7 @@ from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from ..accel.instances import Instances
 from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
 from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, thread_pool, traversal_view
-from .._shapes import batch_bucket
+from .._shapes import batch_bucket, pad_rows_with_last
 from .solid_cells import (MAX_STEPS, SEGMENT_HITS, SolidCells, near_surface, segment_plan, solid_cells,
                           table_votes)
 
@@ -182,14 +182,6 @@ def _side_by_side(calls):
     return list(thread_pool(num_threads()).map(run, calls))
 
 
-def _padded_host(x: np.ndarray, rows: int) -> np.ndarray:
-    """Host ``x`` with its last row repeated up to ``rows`` rows (one transfer to the
-    device, at the call)."""
-    if x.shape[0] == rows:
-        return x
-    return np.concatenate([x, np.repeat(x[-1:], rows - x.shape[0], axis=0)])
-
-
 def _sliced(program, batch, min_rows: int) -> list:
     """Calls of ``program`` on :func:`num_threads` equal slices of host ``batch`` (a
     pytree of ``(K, ...)`` arrays; one slice below ``2 min_rows`` rows), each padded to
@@ -201,7 +193,7 @@ def _sliced(program, batch, min_rows: int) -> list:
     calls = []
     for start in range(0, n, size):
         rows = min(size, n - start)
-        part = jax.tree_util.tree_map(lambda x: _padded_host(x[start:start + size], size), batch)
+        part = jax.tree_util.tree_map(lambda x: pad_rows_with_last(x[start:start + size], size), batch)
         calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[:rows], program(part)))
     return calls
 
