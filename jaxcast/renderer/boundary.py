@@ -31,7 +31,7 @@ both sides of its curve (:func:`side_rays`: camera rays a few ulps of the image'
 off it, or on the side a mesh edge's faces leave, what lies behind the edge; a side
 covered by the edge's own faces is shaded at the edge point itself, :func:`on_curve`; on a
 cast shadow, whether the light reaches each side is traced from the light,
-:func:`cast_shadow_sides`) and adds
+:func:`cast_shadow_side_rays`) and adds
 to its pixel ``w (n . (x - stop_gradient(x)))``, with ``w`` the jump over the sample's
 density (no gradient). That term is exactly zero, so the forward
 image is unchanged, and its derivative in any direction (``jvp``, ``vjp``, ``grad``)
@@ -53,7 +53,7 @@ from ..rays import EMPTY_TMAX, EMPTY_TMIN, Camera, Rays, unchecked_rays
 from .edges import NO_FACE, segment_points
 
 __all__ = ["BoundarySamples", "primary_samples", "shadow_samples", "terminator_samples",
-           "side_rays", "on_curve", "cast_shadow_sides", "boundary_term", "SIDE_OFFSET_ULPS"]
+           "side_rays", "on_curve", "cast_shadow_side_rays", "boundary_term", "SIDE_OFFSET_ULPS"]
 
 # Distance of the two evaluation points from the curve, in units of the rounding of
 # the image's pixel coordinates (this many ulps of the image's size): far enough that
@@ -471,12 +471,13 @@ def on_curve(scene, cam: Camera, samples: BoundarySamples, rays: Rays, hits: Hit
     return rays, hits
 
 
-def cast_shadow_sides(scene, samples: BoundarySamples, rays: Rays, hits: Hits, light_index: int,
-                      index) -> jax.Array:
-    """``(C,)`` bool: whether light ``light_index`` reaches the points that the side rays
+def cast_shadow_side_rays(scene, samples: BoundarySamples, rays: Rays, hits: Hits,
+                          light_index: int, index) -> Rays:
+    """``(C,)`` rays from light ``light_index`` towards the points that the side rays
     ``index`` (rows of :func:`side_rays`' ``2N``, on samples of that light's cast
-    shadows) hit, traced from the light to each point and stopping halfway between the
-    edge that casts the shadow and the point.
+    shadows) hit, stopping halfway between the edge that casts the shadow and the
+    point: the light reaches a point where its ray hits nothing (an empty ray where the
+    side ray hit nothing). The render traces them with its shadow rays, in one batch.
 
     A shadow ray of the render leaves from its point moved off the receiver towards the
     light (:func:`~jaxcast.query.spawn.spawn`, a few ulps of the coordinates): its decision
@@ -495,11 +496,10 @@ def cast_shadow_sides(scene, samples: BoundarySamples, rays: Rays, hits: Hits, l
     point = fixed(rays.origins[index] + t[:, None] * rays.directions[index])
     occluder = jnp.tile(samples.occluder, 2)[index].astype(dtype)
     hit = hit & (occluder > 0)
-    from_light = unchecked_rays(jnp.broadcast_to(light, point.shape),
-                                jnp.where(hit[:, None], point - light, 1),
-                                tmin=jnp.where(hit, 0, EMPTY_TMIN).astype(dtype),
-                                tmax=jnp.where(hit, (1 + occluder) / 2, EMPTY_TMAX).astype(dtype))
-    return ~any_hit(fixed(scene.bvh), from_light, scene.kernel)
+    return unchecked_rays(jnp.broadcast_to(light, point.shape),
+                          jnp.where(hit[:, None], point - light, 1),
+                          tmin=jnp.where(hit, 0, EMPTY_TMIN).astype(dtype),
+                          tmax=jnp.where(hit, (1 + occluder) / 2, EMPTY_TMAX).astype(dtype))
 
 
 def boundary_term(samples: BoundarySamples, jump: jax.Array, width: int, height: int) -> jax.Array:

@@ -94,7 +94,7 @@ from ..query.spawn import spawn
 from .._checks import check_int
 from .._shapes import batch_bucket
 from ..geometry import face_normal, normalized, unit_normal
-from .boundary import (BoundarySamples, boundary_term, cast_shadow_sides, on_curve, primary_samples,
+from .boundary import (BoundarySamples, boundary_term, cast_shadow_side_rays, on_curve, primary_samples,
                        shadow_samples, side_rays, terminator_samples)
 from .scene import Scene
 
@@ -311,6 +311,14 @@ def _shadow_rays(scene: Scene, rays: Rays, hits: Hits, surface: Surface, index: 
                  tmax=SHADOW_TMAX)
 
 
+def _joined(batches: list) -> Rays:
+    """The rays of ``batches`` one after another."""
+    if len(batches) == 1:
+        return batches[0]
+    return unchecked_rays(*(jnp.concatenate([getattr(r, f) for r in batches])
+                            for f in ("origins", "directions", "tmin", "tmax")))
+
+
 @functools.partial(jax.jit, static_argnames=("k",))
 def _unblocked(index: jax.Array | None, blocked: jax.Array, k: int) -> jax.Array:
     """``(K,)`` bool: no hit on the shadow ray of each point (True where none was traced)."""
@@ -447,12 +455,13 @@ def _mirror_capacity(mask: jax.Array, mirror_capacity: int | None) -> int | None
 
 
 def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: bool,
-           rec: _Recorder, mirror_capacity: int | None, decided: dict | None = None):
+           rec: _Recorder, mirror_capacity: int | None, from_light: dict | None = None):
     """``(K, 3)`` colour of rays with closest ``hits``, and their :class:`Surface`.
 
-    ``decided`` maps a light's index to ``(rows (C,), lit (C,) bool)``: those points'
-    visibility of that light, known already (the sides of its cast shadows' edge
-    samples), in place of their shadow rays' answers.
+    ``from_light`` maps a light's index to ``(rows (C,), rays (C,))``: those points'
+    visibility of that light is decided by rays of its own (from the light to the sides
+    of its cast shadows' edge samples: lit where they hit nothing) in place of their
+    shadow rays; they are traced in the shadow rays' batch.
 
     Shadow and AO rays leave only from visible points: an eager render gathers those
     into a batch (:func:`_visible_rows`) that the queries split over the cores
@@ -479,12 +488,17 @@ def _shade(scene: Scene, rays: Rays, hits: Hits, bounces_left: int, primary: boo
             with rec.timed("shadow", out):
                 rows = [jnp.ones((k,), bool)] * len(scene.lights)
                 for i in shadowing:
-                    if traced:
-                        blocked = any_hit(scene.bvh, _shadow_rays(scene, rays, hits, surface, index,
-                                                                  light_index=i), scene.kernel)
-                        rows[i] = _unblocked(index, blocked, k)
-                    if decided and i in decided:
-                        rows[i] = rows[i].at[decided[i][0]].set(decided[i][1])
+                    batch = [_shadow_rays(scene, rays, hits, surface, index, light_index=i)] if traced else []
+                    own = from_light.get(i) if from_light else None
+                    if own is not None:
+                        batch.append(own[1])
+                    if batch:
+                        # One traversal for the light's every ray.
+                        blocked = any_hit(scene.bvh, _joined(batch), scene.kernel)
+                        if traced:
+                            rows[i] = _unblocked(index, blocked[:traced], k)
+                        if own is not None:
+                            rows[i] = rows[i].at[own[0]].set(~blocked[traced:])
                     rec.count("shadow", visible_points, traced)
                 visible = jnp.stack(rows)
                 out.append(visible)
@@ -545,10 +559,10 @@ def render_rays(scene: Scene, rays: Rays, *, profile: bool = False,
 
 
 def _render_hits(scene: Scene, rays: Rays, adjust, profile: bool, mirror_capacity: int | None,
-                 decide=None):
+                 from_light=None):
     """:func:`render_rays`, with ``adjust(rays, hits) -> (rays, hits)`` (or ``None``)
-    applied to the primary hits before shading, and ``decide(rays, hits)`` (or
-    ``None``) giving :func:`_shade`'s ``decided`` lights."""
+    applied to the primary hits before shading, and ``from_light(rays, hits)`` (or
+    ``None``) giving :func:`_shade`'s ``from_light`` rays."""
     rec = _Recorder(profile)
     out: list = []
     with rec.timed("primary", out):
@@ -557,9 +571,9 @@ def _render_hits(scene: Scene, rays: Rays, adjust, profile: bool, mirror_capacit
             rays, hits = adjust(rays, hits)
         out.append(hits)
     rec.count("primary", rays.count, rays.count)
-    decided = decide(rays, hits) if decide is not None else None
+    own_rays = from_light(rays, hits) if from_light is not None else None
     color, surface = _shade(scene, rays, hits, scene.max_bounces, True, rec, mirror_capacity,
-                            decided)
+                            own_rays)
     depth = jnp.where(surface.hit, hits.t, jnp.inf)
     albedo = jnp.where(surface.hit[:, None], surface.albedo,
                        scene.background.astype(surface.albedo.dtype))
@@ -684,16 +698,16 @@ def _boundary(scene: Scene, cam: Camera, key: jax.Array, edge_samples: int,
             parts.append(terminator_samples(scene, cam, i, keys[2 + 2 * j], per_light - cast))
     samples = BoundarySamples(*(jnp.concatenate(x) for x in zip(*parts)))
 
-    def decide(rays, hits):
+    def from_light(rays, hits):
         # Whether the light reaches each side of a cast shadow is traced from the light.
-        return {i: (rows, cast_shadow_sides(still, samples, rays, hits, i, rows))
+        return {i: (rows, cast_shadow_side_rays(still, samples, rays, hits, i, rows))
                 for i, rows in cast_rows.items()}
 
     # The side a mesh edge's faces cover is shaded on the curve itself (on_curve).
     color, depth, _, _, stats = _render_hits(
         still, side_rays(still, cam, samples),
         lambda rays, hits: on_curve(still, cam, samples, rays, hits), False, mirror_capacity,
-        decide)
+        from_light)
     f = jnp.concatenate([color, jnp.isfinite(depth)[:, None].astype(color.dtype)], axis=1)
     term = boundary_term(samples, f[:n] - f[n:], cam.width, cam.height)
     # Per sample: a visibility ray and a look at the side its edge's faces leave; per
