@@ -30,6 +30,15 @@ def _keys(n, start=0):
     return jnp.stack([jax.random.key(start + i) for i in range(n)])
 
 
+def _over_keys(grad):
+    """``grad(*args, key)`` over a batch of keys (the last argument), jitted: one key
+    after another (``lax.map``): the render's loops compile as they are, where ``vmap``
+    would batch every ``while_loop`` of the render, which takes longer to compile and
+    runs no faster (benchmarks/README.md, "The test suite's XLA options"). ``vmap``
+    over renders has its own test."""
+    return jax.jit(lambda *args: jax.lax.map(lambda key: grad(*args[:-1], key), args[-1]))
+
+
 def _column_overlap(lo: float, hi: float) -> np.ndarray:
     """``(SIZE,)`` length of ``[lo, hi]`` inside each pixel column."""
     j = np.arange(SIZE)
@@ -63,7 +72,7 @@ def square_gradients(square_scene):
 
     out = {}
     for n in (0, 512):
-        grad = jax.jit(jax.vmap(jax.grad(lambda m, k: loss(m, k, n)), in_axes=(None, 0)))
+        grad = _over_keys(jax.grad(lambda m, k: loss(m, k, n)))
         both = np.asarray(grad(jnp.zeros(2), _keys(KEYS)))
         out["translate", n], out["scale", n] = both[:, 0], both[:, 1]
     return out
@@ -165,7 +174,7 @@ def test_intersection_edge_matches_closed_form():
         v = jnp.concatenate([jnp.asarray(flat), jnp.asarray(tilted) + theta * jnp.array([1.0, 0, 0])])
         return jnp.sum(w * jc.render(scene.refit(v), cam, spp=4, key=key, edge_samples=512).image[..., 0])
 
-    got = jax.jit(jax.vmap(jax.grad(loss), in_axes=(None, 0)))(0.0, _keys(KEYS)).mean()
+    got = _over_keys(jax.grad(loss))(0.0, _keys(KEYS)).mean()
     expected = (a_flat - a_tilted) * (f / distance) * len(rows) * (int(line) + 0.5) / SIZE
     assert abs(float(got) - expected) <= 0.01 * abs(expected), (float(got), expected)
 
@@ -178,8 +187,7 @@ def _shadow_window_loss(light_y, light_x, scene, cam, w, key):
 
 
 # d/d light_y over keys: one program for every placement of the light and the square.
-_shadow_window_gradients = jax.jit(jax.vmap(jax.grad(_shadow_window_loss),
-                                            in_axes=(None, None, None, None, None, 0)))
+_shadow_window_gradients = _over_keys(jax.grad(_shadow_window_loss))
 SHADOW_POWER = 10.0
 
 
@@ -250,8 +258,7 @@ def _edge_gradients_and_differences(loss, samples, fd_spp, h=0.01):
     """``loss(theta, key, spp, edge_samples)``'s derivative at 0: edge-sampled with
     ``samples = (spp, edge_samples)`` over 32 keys, central differences of ``fd_spp``
     renders over 2 keys, and the standard error of their difference."""
-    grads = np.asarray(jax.jit(jax.vmap(jax.grad(lambda t, k: loss(t, k, *samples)),
-                                        in_axes=(None, 0)))(0.0, _keys(32)))
+    grads = np.asarray(_over_keys(jax.grad(lambda t, k: loss(t, k, *samples)))(0.0, _keys(32)))
     value = jax.jit(lambda t, k: loss(t, k, fd_spp, 0))
     fd = np.array([(float(value(h, k)) - float(value(-h, k))) / (2 * h) for k in _keys(2, 100)])
     se = np.sqrt(grads.var(ddof=1) / grads.size + fd.var(ddof=1) / fd.size)
