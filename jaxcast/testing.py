@@ -90,6 +90,18 @@ def _prepare(vertices, faces, origins, directions, tmin, tmax):
     return v0, v1 - v0, v2 - v0, o, d, tmin, tmax
 
 
+# Ray (or point) against triangle pairs per NumPy temporary of the references: arrays of
+# this many float64 elements stay in the CPU's caches, which runs several times faster
+# than chunks that do not (benchmarks/README.md, "Test references").
+CHUNK_PAIRS = 1 << 16
+
+
+def _rows_per_chunk(chunk: int | None, triangles: int) -> int:
+    """``chunk``, or by default the rows whose pairs with ``triangles`` fill
+    :data:`CHUNK_PAIRS`."""
+    return chunk if chunk is not None else max(1, CHUNK_PAIRS // max(triangles, 1))
+
+
 def _chunks(v0, e1, e2, o, d, tmin, tmax, chunk, edge_tolerance):
     """Per chunk of rays: ``(start, t, u, w)`` with ``t = inf`` where a ray misses."""
     tol = edge_tolerance
@@ -102,8 +114,9 @@ def _chunks(v0, e1, e2, o, d, tmin, tmax, chunk, edge_tolerance):
 
 
 def brute_force(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf,
-                chunk=256, edge_tolerance=0.0):
-    """Closest hit of every ray against every triangle, float64.
+                chunk=None, edge_tolerance=0.0):
+    """Closest hit of every ray against every triangle, float64 (``chunk`` rays at a
+    time; default: from :data:`CHUNK_PAIRS`).
 
     Plane intersection plus inside test by barycentrics (Cramer's rule), computed in
     float64 from the inputs. A hit needs ``u, v, 1-u-v >= -edge_tolerance`` (a positive
@@ -114,6 +127,7 @@ def brute_force(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf,
     ``u = v = 0``.
     """
     v0, e1, e2, o, d, tmin, tmax = _prepare(vertices, faces, origins, directions, tmin, tmax)
+    chunk = _rows_per_chunk(chunk, v0.shape[0])
     n = o.shape[0]
     best_t = np.full(n, np.inf)
     best_p = np.full(n, -1, np.int64)
@@ -131,12 +145,13 @@ def brute_force(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf,
     return best_t, best_p, best_u, best_v
 
 
-def hit_distances(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf, chunk=256,
+def hit_distances(vertices, faces, origins, directions, tmin=0.0, tmax=np.inf, chunk=None,
                   edge_tolerance=0.0) -> np.ndarray:
     """``(N, F)`` float64 distance of every ray to every triangle, ``inf`` where it
     misses; the hit rule is :func:`brute_force`'s (``tmin <= t <= tmax``; pass
     ``tmin=np.nextafter(0, 1)`` for ``t > 0``)."""
     v0, e1, e2, o, d, tmin, tmax = _prepare(vertices, faces, origins, directions, tmin, tmax)
+    chunk = _rows_per_chunk(chunk, v0.shape[0])
     out = np.full((o.shape[0], v0.shape[0]), np.inf)
     for s, t, _, _ in _chunks(v0, e1, e2, o, d, tmin, tmax, chunk, edge_tolerance):
         out[s:s + chunk] = t
@@ -206,7 +221,7 @@ def inside_points(tm: Any, n: int, rng, oversample: int = 4) -> np.ndarray:
         active = np.arange(len(pts))
         for _ in range(40):  # follow each ray from crossing to crossing
             t, _, _, _ = brute_force(tm.vertices, tm.faces, pts[active], dirs[active],
-                                     tmin=tmin[active], chunk=64)
+                                     tmin=tmin[active])
             hit = np.isfinite(t)
             count[active[hit]] += 1
             tmin[active[hit]] = t[hit] * (1 + 1e-9) + 1e-9 * scale
@@ -368,14 +383,15 @@ def closest_point(vertices, faces, points, chunk=1 << 16):
     return q[first], d[first], fi[first]
 
 
-def winding_number(vertices, faces, points, chunk=64):
+def winding_number(vertices, faces, points, chunk=None):
     """Generalized winding number of the mesh at each point (van Oosterom and
     Strackee's solid angle), float64: 1 inside a closed, outward-oriented mesh, 0
-    outside."""
+    outside. ``chunk`` points at a time (default: from :data:`CHUNK_PAIRS`)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
     pts = np.asarray(points, np.float64)
     corners = [[v[f[:, k], axis] for axis in range(3)] for k in range(3)]  # 3 x 3 x (F,)
+    chunk = _rows_per_chunk(chunk, f.shape[0])
     out = np.zeros(pts.shape[0])
     for s in range(0, pts.shape[0], chunk):
         p = pts[s:s + chunk, :, None]  # (n, 3, 1)
