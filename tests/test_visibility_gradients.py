@@ -34,7 +34,7 @@ def _over_keys(grad):
     """``grad(*args, key)`` over a batch of keys (the last argument), jitted: one key
     after another (``lax.map``): the render's loops compile as they are, where ``vmap``
     would batch every ``while_loop`` of the render, which takes longer to compile and
-    runs no faster (benchmarks/README.md, "The test suite's XLA options"). ``vmap``
+    runs no faster (benchmarks/README.md, "Renders over keys"). ``vmap``
     over renders has its own test."""
     return jax.jit(lambda *args: jax.lax.map(lambda key: grad(*args[:-1], key), args[-1]))
 
