@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["SMALLEST_TABLE", "batch_bucket", "chunk_rows", "bucket", "table_bucket", "stack_bucket",
-           "pad_rows", "pad_rows_with_last"]
+           "pad_rows", "pad_rows_with_last", "row_range",
+           "joined_rows"]
 
 #: The fewest rows a traversal view pads a table (triangles, nodes, cells) to, so every
 #: small mesh shares one compiled program per query (at most about 0.4 MB of padding).
@@ -56,18 +57,66 @@ def stack_bucket(n: int) -> int:
     return bucket(n, 32)
 
 
+def _host_view(x) -> np.ndarray | None:
+    """``x``'s values as NumPy where that costs no copy between memories: a NumPy
+    array, or a concrete array on one CPU device; else ``None`` (traced, sharded, or on
+    an accelerator)."""
+    if isinstance(x, np.ndarray):
+        return x
+    if (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and x.is_fully_addressable
+            and len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"):
+        return np.asarray(x)
+    return None
+
+
+def _like(out: np.ndarray, x) -> jax.Array | np.ndarray:
+    """``out`` (NumPy) where ``x`` is: NumPy stays NumPy, a device array's device."""
+    if isinstance(x, np.ndarray):
+        return out
+    return jax.device_put(out, x.sharding) if x.committed else jnp.asarray(out)
+
+
 def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:
-    """``x`` with rows of ``fill`` appended up to ``rows`` (differentiable: a concatenation)."""
+    """``x`` with rows of ``fill`` appended up to ``rows`` (traced: a concatenation,
+    differentiable). Concrete arrays in host memory are padded by NumPy: eager padding
+    by XLA would compile two small programs for each new shape."""
     if rows == x.shape[0]:
         return x
+    host = _host_view(x)
+    if host is not None:
+        filler = np.full((rows - host.shape[0],) + host.shape[1:], fill, host.dtype)
+        return _like(np.concatenate([host, filler]), x)
     filler = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, x.dtype)
     return jnp.concatenate([x, filler])
 
 
+def row_range(x: jax.Array, start: int, stop: int) -> jax.Array:
+    """``x[start:stop]``; for concrete arrays in host memory a copy by NumPy (eager
+    slicing by XLA compiles a program for each new shape)."""
+    if start == 0 and stop >= x.shape[0]:
+        return x
+    host = _host_view(x)
+    if host is not None:
+        return _like(np.ascontiguousarray(host[start:stop]), x)
+    return x[start:stop]
+
+
+def joined_rows(parts: list, count: int) -> jax.Array:
+    """The first ``count`` rows of ``parts`` one after another (by NumPy where every
+    part is a concrete array in host memory, as :func:`row_range`)."""
+    hosts = [_host_view(x) for x in parts]
+    if all(h is not None for h in hosts):
+        return _like(np.concatenate(hosts)[:count], parts[0])
+    return jnp.concatenate(parts)[:count]
+
+
 def pad_rows_with_last(x: jax.Array, rows: int) -> jax.Array:
     """``x`` with its last row repeated up to ``rows`` rows; a NumPy ``x`` stays on the
-    host (one transfer to the device, when a program takes it)."""
+    host (one transfer to the device, when a program takes it), and concrete arrays in
+    host memory are padded by NumPy (as :func:`pad_rows`)."""
     if rows == x.shape[0]:
         return x
-    xp = np if isinstance(x, np.ndarray) else jnp
-    return xp.concatenate([x, xp.repeat(x[-1:], rows - x.shape[0], axis=0)])
+    host = _host_view(x)
+    if host is not None:
+        return _like(np.concatenate([host, np.repeat(host[-1:], rows - host.shape[0], axis=0)]), x)
+    return jnp.concatenate([x, jnp.repeat(x[-1:], rows - x.shape[0], axis=0)])

@@ -26,11 +26,10 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Iterator
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_int
-from .._shapes import batch_bucket, pad_rows_with_last
+from .._shapes import batch_bucket, joined_rows, pad_rows_with_last, row_range
 from ..accel.base import Accelerator
 
 __all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads", "thread_pool", "show_progress",
@@ -160,7 +159,7 @@ def _on_one_device(impl, accel: Any, batch: Any, pad, static: dict) -> Any:
     if size == count:
         return impl(accel, batch, **static)
     out = impl(accel, pad(batch, size), **static)
-    return jax.tree_util.tree_map(lambda x: x[:count], out)
+    return jax.tree_util.tree_map(lambda x: row_range(x, 0, count), out)
 
 
 # Rows per piece while :func:`show_progress` is in effect (None: no progress shown).
@@ -194,16 +193,16 @@ def _in_pieces(impl, accel: Any, batch: Any, pad, piece: int, static: dict) -> A
     outs = []
     with tqdm(total=count, unit="row", unit_scale=True, desc="jaxcast", leave=False) as bar:
         for start in range(0, count, piece):
-            part = jax.tree_util.tree_map(lambda x: x[start:start + piece], batch)
+            part = jax.tree_util.tree_map(lambda x: row_range(x, start, start + piece), batch)
             rows = jax.tree_util.tree_leaves(part)[0].shape[0]
             if rows < piece:  # the last piece runs in the others' program
                 out = _on_one_device(impl, accel, pad(part, piece), pad, static)
-                out = jax.tree_util.tree_map(lambda x: x[:rows], out)
+                out = jax.tree_util.tree_map(lambda x: row_range(x, 0, rows), out)
             else:
                 out = _on_one_device(impl, accel, part, pad, static)
             outs.append(jax.block_until_ready(out))
             bar.update(rows)
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *outs)
+    return jax.tree_util.tree_map(lambda *x: joined_rows(list(x), count), *outs)
 
 
 def num_threads() -> int:
@@ -238,10 +237,10 @@ def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> 
     size = batch_bucket(-(-count // threads))
     parts = []
     for start in range(0, count, size):
-        part = jax.tree_util.tree_map(lambda x: x[start:start + size], batch)
+        part = jax.tree_util.tree_map(lambda x: row_range(x, start, start + size), batch)
         parts.append(pad(part, size) if count - start < size else part)
     outs = list(thread_pool(len(parts)).map(lambda part: impl(accel, part, **static), parts))
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:count], *outs)
+    return jax.tree_util.tree_map(lambda *x: joined_rows(list(x), count), *outs)
 
 
 _REPLICAS: dict[tuple[int, Any], Any] = {}
