@@ -17,6 +17,7 @@ vertex. For a closed, consistently oriented mesh this is exactly inside/outside.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -189,7 +190,16 @@ def _edge_ids(vid: np.ndarray) -> np.ndarray:
 
 def _normals_from(coords: jax.Array, vid: np.ndarray, eid: np.ndarray) -> jax.Array:
     """``(F, 21)``: per row the face normal, the pseudonormals of its edges 0, 1, 2 and
-    of its vertices 0, 1, 2 (feature order of :func:`kernels.closest_point_on_triangle`)."""
+    of its vertices 0, 1, 2 (feature order of :func:`kernels.closest_point_on_triangle`).
+    One program (eagerly, each of its operations would compile one of its own for
+    every new table size)."""
+    return _normals_program(coords, jnp.asarray(vid), jnp.asarray(eid), vertices=int(vid.max()) + 1,
+                            edges=int(eid.max()) + 1)
+
+
+@partial(jax.jit, static_argnames=("vertices", "edges"))
+def _normals_program(coords: jax.Array, vid: jax.Array, eid: jax.Array, vertices: int,
+                     edges: int) -> jax.Array:
     tri = coords.reshape(-1, 3, 3)
     n = jnp.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     length = jnp.linalg.norm(n, axis=-1, keepdims=True)
@@ -200,15 +210,12 @@ def _normals_from(coords: jax.Array, vid: np.ndarray, eid: np.ndarray) -> jax.Ar
         y = tri[:, (k + 2) % 3] - tri[:, k]
         angles.append(jnp.arctan2(jnp.linalg.norm(jnp.cross(x, y), axis=-1), jnp.sum(x * y, axis=-1)))
     angle = jnp.stack(angles, axis=1)  # (F, 3)
-    nv = int(vid.max()) + 1
-    ne = int(eid.max()) + 1
     vsum = jax.ops.segment_sum((angle[..., None] * unit[:, None, :]).reshape(-1, 3),
-                               jnp.asarray(vid.reshape(-1)), num_segments=nv)
-    esum = jax.ops.segment_sum(jnp.repeat(unit, 3, axis=0), jnp.asarray(eid.reshape(-1)),
-                               num_segments=ne)
-    edges = esum[jnp.asarray(eid)]  # (F, 3, 3)
-    verts = vsum[jnp.asarray(vid)]
-    return jnp.concatenate([n, edges.reshape(-1, 9), verts.reshape(-1, 9)], axis=1)
+                               vid.reshape(-1), num_segments=vertices)
+    esum = jax.ops.segment_sum(jnp.repeat(unit, 3, axis=0), eid.reshape(-1), num_segments=edges)
+    at_edges = esum[eid]  # (F, 3, 3)
+    at_vertices = vsum[vid]
+    return jnp.concatenate([n, at_edges.reshape(-1, 9), at_vertices.reshape(-1, 9)], axis=1)
 
 
 _NORMALS: dict[int, Any] = {}
