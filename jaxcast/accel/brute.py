@@ -8,10 +8,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import kernels
 from .._pytree import pytree_dataclass, replace, static_field
-from ..geometry import Mesh, TriangleTable, float_dtype
+from ..geometry import Mesh, TriangleTable, float_dtype, is_concrete
 from .._checks import check_int
 from .base import (Accelerator, BuildInfo, accepts_meshes, array_bytes, check_refit_vertices,
                    point_triangle_distance2, triangle_distance)
@@ -59,8 +60,13 @@ class BruteForce(Accelerator):
         per_step = check_int("per_step", per_step, 1)
         t0 = time.perf_counter()
         faces = jnp.asarray(mesh.faces)
-        coords = jnp.asarray(mesh.vertices, float_dtype(mesh.vertices))[faces].reshape(-1, 9)
-        table = TriangleTable(coords=coords, prim=jnp.arange(mesh.num_faces, dtype=jnp.int32))
+        dtype = float_dtype(mesh.vertices)
+        if is_concrete(mesh.vertices) and is_concrete(mesh.faces):  # gathered on the host: no program per mesh size
+            coords = jnp.asarray(np.asarray(mesh.vertices, dtype)[np.asarray(mesh.faces)].reshape(-1, 9))
+        else:
+            coords = jnp.asarray(mesh.vertices, dtype)[faces].reshape(-1, 9)
+        prim = jnp.asarray(np.arange(mesh.num_faces, dtype=np.int32))
+        table = TriangleTable(coords=coords, prim=prim)
         return cls(triangles=table, faces=faces, num_vertices=mesh.num_vertices,
                    per_step=int(per_step), info=BuildInfo(time.perf_counter() - t0))
 
