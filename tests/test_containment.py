@@ -81,6 +81,34 @@ def test_table_cavity_is_outside_and_far_points_are_free():
     np.testing.assert_array_equal(np.asarray(jc.contains(bvh, points, table=True)), truth)
 
 
+def test_table_segments_and_full_rays_dealt_over_threads_answer_as_the_rays(monkeypatch):
+    """An icosphere with a hole (boundary edges: shadows, so some points need full
+    rays besides their short segments), two threads: both kinds of rows are dealt to
+    both threads' parts, in one program each, and every answer is the one the three
+    full rays give without the table."""
+    tm = trimesh.creation.icosphere(subdivisions=3)
+    tm = trimesh.Trimesh(tm.vertices, tm.faces[tm.triangles_center[:, 2] < 0.8], process=False)
+    bvh = jc.BVH.build(jc.Mesh(tm.vertices.astype(np.float32), tm.faces))
+    points = np.random.default_rng(17).uniform(-1.3, 1.3, (N_RAYS, 3)).astype(np.float32)
+    monkeypatch.setenv("JAXCAST_NUM_THREADS", "2")
+    monkeypatch.setattr(containment_module, "MIN_SEGMENT_ROWS", 16)
+    dealt = []
+    deal = containment_module._dealt
+
+    def spy(program, batch, long_from, min_rows):
+        calls, rows = deal(program, batch, long_from, min_rows)
+        dealt.append((long_from, rows))
+        return calls, rows
+
+    monkeypatch.setattr(containment_module, "_dealt", spy)
+    got = np.asarray(jc.contains(bvh, points, table=True))
+    (long_from, rows), = dealt
+    assert len(rows) == 2 and all((r < long_from).any() and (r >= long_from).any() for r in rows)
+    np.testing.assert_array_equal(np.sort(np.concatenate(rows)), np.arange(sum(r.size for r in rows)))
+    np.testing.assert_array_equal(got, np.asarray(jc.contains(bvh, points, table=False)))
+    assert 0 < got.sum() < got.size
+
+
 def _check_near_surface(tm, bvh, cells, rng):
     """The table's near-surface test (which points look for their nearest feature's
     side): every point within its reach of the surface (float64 closest points) is

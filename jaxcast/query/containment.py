@@ -166,6 +166,10 @@ _CELLS: dict = {}
 # Rows of a batch of short segments (of full rays) below which it is not sliced over
 # threads.
 MIN_SEGMENT_ROWS = 128
+# Lanes of the segment program's pool. The table leaves a few thousand segments at
+# most, a few hundred to tens of steps each: in a larger pool the lanes of the last
+# fill idle while its longest segments finish (benchmarks/README.md, occupancy).
+SEGMENT_POOL = 256
 MIN_RAY_ROWS = 32
 MIN_PLAN_ROWS = 256
 MIN_TABLE_ROWS = 4096
@@ -196,6 +200,27 @@ def _sliced(program, batch, min_rows: int) -> list:
         part = jax.tree_util.tree_map(lambda x: pad_rows_with_last(x[start:start + size], size), batch)
         calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[:rows], program(part)))
     return calls
+
+
+def _dealt(program, batch, long_from: int, min_rows: int) -> tuple[list, list]:
+    """``(calls, rows)``: calls of ``program`` on :func:`num_threads` parts of host
+    ``batch`` (one part below ``2 min_rows`` rows), each padded to one size bucket and
+    cut back, and the rows of ``batch`` each part holds. Each part holds an equal share
+    of the rows from ``long_from`` on (full rays: they take longest), first, then of
+    the rows before it: in one lane pool the short ones fill the lanes the long ones
+    leave, and no thread waits on another's long rays."""
+    n = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    if n == 0:
+        return [], []
+    parts = max(1, min(num_threads(), n // max(min_rows, 1)))
+    rows = [np.concatenate([longs, shorts]) for longs, shorts in
+            zip(np.array_split(np.arange(long_from, n), parts), np.array_split(np.arange(long_from), parts))]
+    size = batch_bucket(max(r.size for r in rows))
+    calls = []
+    for r in rows:
+        part = jax.tree_util.tree_map(lambda x, r=r: pad_rows_with_last(x[r], size), batch)
+        calls.append(lambda part=part, k=r.size: jax.tree_util.tree_map(lambda x: np.asarray(x)[:k], program(part)))
+    return calls, rows
 
 
 def _solid_cells_of(accel: Any, kernel: str) -> SolidCells | None:
@@ -361,13 +386,18 @@ def _tabulated(wrapped, cells: SolidCells, values: np.ndarray, max_hits: int, ke
     directions = np.concatenate([dirs[first[sel]], dirs[spec_k]]).astype(dtype)
     lengths = np.concatenate([far, seg_far[spec_k, spec_p]]).astype(dtype)
     batch = (origins, directions, lengths)
-    program = partial(_segment_crossings_jit, view, slots=slots, kernel=kernel, pool_size=pool_size)
-    calls = (_sliced(program, tuple(x[:short] for x in batch), MIN_SEGMENT_ROWS)
-             + _sliced(program, tuple(x[short:] for x in batch), MIN_RAY_ROWS))
+    program = partial(_segment_crossings_jit, view, slots=slots, kernel=kernel,
+                      pool_size=min(pool_size, SEGMENT_POOL))
+    calls, dealt = _dealt(program, batch, short, MIN_SEGMENT_ROWS)
     outs = _side_by_side(calls + side_calls)
     take_sides(outs[len(calls):])
     outs = outs[:len(calls)]
-    got = tuple(np.concatenate(x) for x in zip(*outs)) if outs else None
+    got = None
+    if outs:
+        order = np.concatenate(dealt)
+        got = tuple(np.empty((order.size,) + x[0].shape[1:], x[0].dtype) for x in zip(*outs))
+        for g, parts in zip(got, zip(*outs)):
+            g[order] = np.concatenate(parts)
     crossings, full, hit_surface = np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, bool)
     on_surface = np.zeros(m, bool)
     retry = np.zeros(m, bool)
