@@ -14,7 +14,7 @@ The parity of a clear cell's centre ``c`` is that of ``c``'s ray: the crossings 
 segment ``c -> c + m h d`` (``h`` the cell size, ``m >= 1`` the first step that lands in
 another clear cell, or leaves the grid) plus the parity of the cell it lands in. Where
 no surface cell is within one cell of the segment it crosses nothing; otherwise it is
-cast (:func:`jaxcast.count_hits`). Summing along these chains (pointer jumping) gives
+cast (:func:`jaxcast.count_hits`). Summing along these chains (slab by slab) gives
 every clear cell's crossing count; a chain that meets an unclear cell within
 :data:`MAX_STEPS` steps, or a segment that fills its slots, leaves its cells unknown.
 The grid has two spare cells around the mesh's box: a ray that leaves the grid leaves
@@ -251,15 +251,20 @@ def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
     cast = np.zeros(shape, bool)
     flat = np.arange(clear.size).reshape(shape)
     ones = np.ones(shape, bool)
+    # Whether the segment to step m passes a surface cell: the walk to step m passes
+    # the cells of the walk to step m - 1 and more, so the union grows by the new ones.
+    hits_surface = np.zeros(shape, bool)
+    seen: set = set()
     for m in range(1, MAX_STEPS + 1):
         o = landing[m - 1]
         into = _shifted(clear, o, True) & clear & (steps == 0)
         in_grid = _shifted(ones, o, False)
         steps[into] = m
         succ[into & in_grid] = flat[into & in_grid] + int(o @ strides)
-        hits_surface = np.zeros(shape, bool)
         for v in passed[m - 1]:
-            hits_surface |= _shifted(surface, v, False)
+            if tuple(v) not in seen:
+                seen.add(tuple(v))
+                hits_surface |= _shifted(surface, v, False)
         cast |= into & hits_surface
     # No clear cell within reach (a ray running along the surface): a full ray.
     stuck = clear & (steps == 0)
@@ -268,21 +273,28 @@ def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
 
 
 def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
-                  cast_count: np.ndarray) -> np.ndarray:
+                  cast_count: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """``(X*Y*Z,)`` int8 crossings of the ray from each clear cell's centre (``-1``
-    where unknown): the segments' counts summed along the chains by pointer jumping.
+    where unknown): the segments' counts summed along the chains (saturating at 127).
     ``cast_count`` holds each cell's segment count (0 where not cast, ``-1`` where the
-    segment filled its slots)."""
+    segment filled its slots).
+
+    A cell's successor lies at least one cell farther along the direction's largest
+    component (each step of a unit direction moves more than half a cell along it), so
+    the sums are taken one slab of cells across that axis at a time, from the far end:
+    every successor's sum is final before its predecessors read it."""
+    shape = clear.shape
     value = np.maximum(cast_count.reshape(-1), 0).astype(np.int32)
     known = (clear & (steps != 0)).reshape(-1) & (cast_count.reshape(-1) >= 0)
-    nxt = succ.reshape(-1).copy()
-    live = np.flatnonzero(nxt >= 0)
-    while live.size:
-        to = nxt[live]
-        value[live] = np.minimum(value[live] + value[to], 127)
-        known[live] &= known[to]
-        nxt[live] = nxt[to]
-        live = live[nxt[live] >= 0]
+    nxt = succ.reshape(-1)
+    axis = int(np.argmax(np.abs(direction)))
+    cells = np.moveaxis(np.arange(value.size).reshape(shape), axis, 0)
+    for i in (range(shape[axis] - 1, -1, -1) if direction[axis] > 0 else range(shape[axis])):
+        slab = cells[i].reshape(-1)
+        slab = slab[nxt[slab] >= 0]
+        to = nxt[slab]
+        value[slab] = np.minimum(value[slab] + value[to], 127)
+        known[slab] &= known[to]
     return np.where(known, value, -1).astype(np.int8)
 
 
@@ -332,7 +344,7 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
         part = got[start:start + r.size]
         start += r.size
         cast_count[r] = np.where(part >= SEGMENT_HITS, -1, part)
-        counts[k] = _chain_counts(clear, steps, succ, cast_count).reshape(tuple(shape))
+        counts[k] = _chain_counts(clear, steps, succ, cast_count, directions[k]).reshape(tuple(shape))
     # Queries read the table on the device.
     counts = jax.device_put(np.ascontiguousarray(counts.reshape(len(directions), -1).T))
     if shadowed is not None:
