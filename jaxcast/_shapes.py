@@ -73,7 +73,8 @@ def _like(out: np.ndarray, x) -> jax.Array | np.ndarray:
     """``out`` (NumPy) where ``x`` is: NumPy stays NumPy, a device array's device."""
     if isinstance(x, np.ndarray):
         return out
-    return jax.device_put(out, x.sharding) if x.committed else jnp.asarray(out)
+    # device_put, not jnp.asarray: that compiles a copy program for each new shape.
+    return jax.device_put(out, x.sharding) if x.committed else jax.device_put(out)
 
 
 def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:

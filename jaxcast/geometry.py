@@ -280,7 +280,7 @@ def _validate_vertices(vertices: Any, faces: np.ndarray) -> jax.Array:
             bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
             raise ValueError(f"vertices must be finite: {bad.size} vertices hold NaN or inf, "
                              f"first at rows {_first_rows(bad)}")
-        return jnp.asarray(np.asarray(v, dtype=dtype))  # converted on the host: no program
+        return jax.device_put(np.asarray(v, dtype=dtype))  # converted on the host: no program
     return jnp.asarray(vertices).astype(dtype)
 
 

@@ -59,13 +59,15 @@ class BruteForce(Accelerator):
             raise ValueError(f"mesh must be a jaxcast.Mesh, got {type(mesh).__name__}")
         per_step = check_int("per_step", per_step, 1)
         t0 = time.perf_counter()
-        faces = jnp.asarray(mesh.faces)
         dtype = float_dtype(mesh.vertices)
-        if is_concrete(mesh.vertices) and is_concrete(mesh.faces):  # gathered on the host: no program per mesh size
-            coords = jnp.asarray(np.asarray(mesh.vertices, dtype)[np.asarray(mesh.faces)].reshape(-1, 9))
+        if is_concrete(mesh.vertices) and is_concrete(mesh.faces):
+            # Gathered on the host and put on the device: no program per mesh size.
+            faces = jax.device_put(np.asarray(mesh.faces))
+            coords = jax.device_put(np.asarray(mesh.vertices, dtype)[np.asarray(mesh.faces)].reshape(-1, 9))
         else:
+            faces = jnp.asarray(mesh.faces)
             coords = jnp.asarray(mesh.vertices, dtype)[faces].reshape(-1, 9)
-        prim = jnp.asarray(np.arange(mesh.num_faces, dtype=np.int32))
+        prim = jax.device_put(np.arange(mesh.num_faces, dtype=np.int32))
         table = TriangleTable(coords=coords, prim=prim)
         return cls(triangles=table, faces=faces, num_vertices=mesh.num_vertices,
                    per_step=int(per_step), info=BuildInfo(time.perf_counter() - t0))
