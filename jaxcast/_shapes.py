@@ -58,13 +58,15 @@ def stack_bucket(n: int) -> int:
 
 
 def _host_view(x) -> np.ndarray | None:
-    """``x``'s values as NumPy where that costs no copy between memories: a NumPy
-    array, or a concrete array on one CPU device; else ``None`` (traced, sharded, or on
-    an accelerator)."""
+    """``x``'s values as NumPy where that costs no copy between memories and no wait: a
+    NumPy array, or a computed array on one CPU device; else ``None`` (traced, sharded,
+    on an accelerator, or still being computed: reading it would block the caller,
+    where XLA's operations are queued behind the computation)."""
     if isinstance(x, np.ndarray):
         return x
     if (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and x.is_fully_addressable
-            and len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"):
+            and len(x.devices()) == 1 and next(iter(x.devices())).platform == "cpu"
+            and x.is_ready()):
         return np.asarray(x)
     return None
 
@@ -79,8 +81,9 @@ def _like(out: np.ndarray, x) -> jax.Array | np.ndarray:
 
 def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:
     """``x`` with rows of ``fill`` appended up to ``rows`` (traced: a concatenation,
-    differentiable). Concrete arrays in host memory are padded by NumPy: eager padding
-    by XLA would compile two small programs for each new shape."""
+    differentiable). Computed arrays in host memory are padded by NumPy (eager padding
+    by XLA would compile two small programs for each new shape); others, such as a
+    query's answers still being computed, by XLA, which keeps the call asynchronous."""
     if rows == x.shape[0]:
         return x
     host = _host_view(x)
@@ -92,8 +95,8 @@ def pad_rows(x: jax.Array, rows: int, fill) -> jax.Array:
 
 
 def row_range(x: jax.Array, start: int, stop: int) -> jax.Array:
-    """``x[start:stop]``; for concrete arrays in host memory a copy by NumPy (eager
-    slicing by XLA compiles a program for each new shape)."""
+    """``x[start:stop]``; for computed arrays in host memory a copy by NumPy (eager
+    slicing by XLA compiles a program for each new shape), as :func:`pad_rows`."""
     if start == 0 and stop >= x.shape[0]:
         return x
     host = _host_view(x)
@@ -104,7 +107,7 @@ def row_range(x: jax.Array, start: int, stop: int) -> jax.Array:
 
 def joined_rows(parts: list, count: int) -> jax.Array:
     """The first ``count`` rows of ``parts`` one after another (by NumPy where every
-    part is a concrete array in host memory, as :func:`row_range`)."""
+    part is a computed array in host memory, as :func:`pad_rows`)."""
     hosts = [_host_view(x) for x in parts]
     if all(h is not None for h in hosts):
         return _like(np.concatenate(hosts)[:count], parts[0])
@@ -113,7 +116,7 @@ def joined_rows(parts: list, count: int) -> jax.Array:
 
 def pad_rows_with_last(x: jax.Array, rows: int) -> jax.Array:
     """``x`` with its last row repeated up to ``rows`` rows; a NumPy ``x`` stays on the
-    host (one transfer to the device, when a program takes it), and concrete arrays in
+    host (one transfer to the device, when a program takes it), and computed arrays in
     host memory are padded by NumPy (as :func:`pad_rows`)."""
     if rows == x.shape[0]:
         return x
