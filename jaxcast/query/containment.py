@@ -171,7 +171,9 @@ MIN_SEGMENT_ROWS = 128
 # fill idle while its longest segments finish (benchmarks/README.md, occupancy).
 SEGMENT_POOL = 256
 MIN_RAY_ROWS = 32
-MIN_PLAN_ROWS = 256
+# The plan of a few thousand points runs faster as one program than in slices side by
+# side (benchmarks/README.md, occupancy).
+MIN_PLAN_ROWS = 2048
 MIN_TABLE_ROWS = 4096
 
 
