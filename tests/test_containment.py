@@ -97,7 +97,8 @@ def test_table_segments_and_full_rays_dealt_over_threads_answer_as_the_rays(monk
 
     def spy(program, batch, long_from, min_rows):
         calls, rows = deal(program, batch, long_from, min_rows)
-        dealt.append((long_from, rows))
+        if long_from < jax.tree_util.tree_leaves(batch)[0].shape[0]:  # the segments (no other stage has long rows)
+            dealt.append((long_from, rows))
         return calls, rows
 
     monkeypatch.setattr(containment_module, "_dealt", spy)

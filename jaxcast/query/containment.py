@@ -190,18 +190,8 @@ def _side_by_side(calls):
 
 def _sliced(program, batch, min_rows: int) -> list:
     """Calls of ``program`` on :func:`num_threads` equal slices of host ``batch`` (a
-    pytree of ``(K, ...)`` arrays; one slice below ``2 min_rows`` rows), each padded to
-    its size bucket and cut back; none for an empty batch."""
-    n = jax.tree_util.tree_leaves(batch)[0].shape[0]
-    if n == 0:
-        return []
-    size = batch_bucket(-(-n // max(1, min(num_threads(), n // max(min_rows, 1)))))
-    calls = []
-    for start in range(0, n, size):
-        rows = min(size, n - start)
-        part = jax.tree_util.tree_map(lambda x: pad_rows_with_last(x[start:start + size], size), batch)
-        calls.append(lambda part=part, rows=rows: jax.tree_util.tree_map(lambda x: np.asarray(x)[:rows], program(part)))
-    return calls
+    pytree of ``(K, ...)`` arrays), in row order: :func:`_dealt` with no long rows."""
+    return _dealt(program, batch, jax.tree_util.tree_leaves(batch)[0].shape[0], min_rows)[0]
 
 
 def _dealt(program, batch, long_from: int, min_rows: int) -> tuple[list, list]:
