@@ -142,6 +142,20 @@ def pytest_make_collect_report(collector):
     _forbid_unexpected_skip(outcome.get_result())
 
 
+# Modules whose tests run longest (a subprocess of its own, edge-sampled renders against
+# finite differences, every query on several thread counts): collected first, so that
+# pytest-xdist's workers start on them and the run ends on short tests, not with one
+# worker idle while the other finishes a long one. Whole modules keep their order (and
+# their module fixtures).
+LONG_MODULES_FIRST = ("test_sharding.py", "test_visibility_gradients.py", "test_threads.py",
+                      "test_instances.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONG_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within
+
+
 @pytest.fixture(scope="session")
 def fandisk_tm() -> trimesh.Trimesh:
     return load_trimesh("fandisk")
