@@ -193,8 +193,7 @@ def _normals_from(coords: jax.Array, vid: np.ndarray, eid: np.ndarray) -> jax.Ar
     of its vertices 0, 1, 2 (feature order of :func:`kernels.closest_point_on_triangle`).
     One program (eagerly, each of its operations would compile one of its own for
     every new table size)."""
-    return _normals_program(coords, jnp.asarray(vid), jnp.asarray(eid), vertices=int(vid.max()) + 1,
-                            edges=int(eid.max()) + 1)
+    return _normals_program(coords, vid, eid, vertices=int(vid.max()) + 1, edges=int(eid.max()) + 1)
 
 
 @partial(jax.jit, static_argnames=("vertices", "edges"))

@@ -692,7 +692,7 @@ def _boundary(scene: Scene, cam: Camera, key: jax.Array, edge_samples: int,
     for j, i in enumerate(shadowing):
         if cast:
             start = sum(p.weight.shape[0] for p in parts)
-            cast_rows[i] = jnp.asarray(np.r_[start:start + cast, n + start:n + start + cast], jnp.int32)
+            cast_rows[i] = np.r_[start:start + cast, n + start:n + start + cast].astype(np.int32)
             parts.append(shadow_samples(scene, cam, i, keys[1 + 2 * j], cast))
         if per_light - cast:
             parts.append(terminator_samples(scene, cam, i, keys[2 + 2 * j], per_light - cast))
