@@ -232,14 +232,22 @@ def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> 
     the GIL while a program runs), results joined in row order. Each row's answer does
     not depend on the others: the same triangles and decisions as one call, and the
     same values to within rounding (a program of another batch size may round the last
-    bits differently, as between any two batch sizes)."""
+    bits differently, as between any two batch sizes).
+
+    Each thread waits for its slice's answers, so the call returns once they are
+    computed. Slices left to run asynchronously now and then ran one after the other,
+    taking twice as long (benchmarks/README.md, "Threads")."""
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
     size = batch_bucket(-(-count // threads))
     parts = []
     for start in range(0, count, size):
         part = jax.tree_util.tree_map(lambda x: row_range(x, start, start + size), batch)
         parts.append(pad(part, size) if count - start < size else part)
-    outs = list(thread_pool(len(parts)).map(lambda part: impl(accel, part, **static), parts))
+
+    def run(part):
+        return jax.block_until_ready(impl(accel, part, **static))
+
+    outs = list(thread_pool(len(parts)).map(run, parts))
     return jax.tree_util.tree_map(lambda *x: joined_rows(list(x), count), *outs)
 
 
