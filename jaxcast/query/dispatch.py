@@ -235,8 +235,8 @@ def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> 
     bits differently, as between any two batch sizes).
 
     Each thread waits for its slice's answers, so the call returns once they are
-    computed. Slices left to run asynchronously now and then ran one after the other,
-    taking twice as long (benchmarks/README.md, "Threads")."""
+    computed: slices left running asynchronously at times run one after the other
+    (benchmarks/README.md, "Threads: waiting for each slice")."""
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
     size = batch_bucket(-(-count // threads))
     parts = []
