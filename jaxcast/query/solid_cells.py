@@ -226,16 +226,33 @@ def _shifted(mask: np.ndarray, offset, fill: bool) -> np.ndarray:
     return out
 
 
-def _walk(direction: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+def _or_shifted(out: np.ndarray, mask: np.ndarray, offset) -> None:
+    """``out[c] |= mask[c + offset]`` for every cell ``c`` (nothing beyond the grid), in
+    place: no grid-sized temporary."""
+    src, dst = [], []
+    for o, n in zip(offset, mask.shape):
+        o = int(o)
+        if abs(o) >= n:
+            return
+        src.append(slice(max(o, 0), n + min(o, 0)))
+        dst.append(slice(max(-o, 0), n - max(o, 0)))
+    out[tuple(dst)] |= mask[tuple(src)]
+
+
+def _walk(direction: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """From a cell's centre along unit ``direction`` (in cells): ``landing[m - 1]``, the
-    offset of the cell ``m`` cells on, and ``passed[m - 1]``, the offsets of every cell
-    the segment to it passes (sampled finely; the cells' margin covers what falls
-    between samples). The same for every cell: all start at centres."""
-    t = np.linspace(0, steps, 4096 * steps + 1)
+    offset of the cell ``m`` cells on; ``passed``, the offsets of every cell the segment
+    to ``steps`` cells on passes (sampled finely; the cells' margin covers what falls
+    between samples), and ``reached``, the first ``m`` whose segment passes each. The
+    same for every cell: all start at centres."""
+    samples = 4096
+    t = np.linspace(0, steps, samples * steps + 1)
     cells = np.floor(0.5 + t[:, None] * direction[None, :]).astype(np.int64)
     landing = np.floor(0.5 + np.arange(1, steps + 1)[:, None] * direction[None, :]).astype(np.int64)
-    passed = [np.unique(cells[: 4096 * m + 1], axis=0) for m in range(1, steps + 1)]
-    return landing, passed
+    # The walk moves one way along each axis, so each cell's samples form one run.
+    first = np.flatnonzero(np.r_[True, np.any(cells[1:] != cells[:-1], axis=1)])
+    reached = np.maximum(-(-first // samples), 1)
+    return landing, cells[first], reached
 
 
 def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
@@ -244,32 +261,39 @@ def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
     (``-1``); ``steps = -1`` where none (the cell casts a full ray); and ``cast``,
     whether its segment passes a surface cell (else it crosses nothing)."""
     shape = clear.shape
-    landing, passed = _walk(direction, MAX_STEPS)
+    landing, passed, reached = _walk(direction, MAX_STEPS)
     strides = np.array([shape[1] * shape[2], shape[2], 1])
     steps = np.zeros(shape, np.int8)
-    succ = np.full(shape, -1, np.int64)
     cast = np.zeros(shape, bool)
-    flat = np.arange(clear.size).reshape(shape)
+    leaves = np.zeros(shape, bool)  # the landing cell lies beyond the grid
     ones = np.ones(shape, bool)
     # Whether the segment to step m passes a surface cell: the walk to step m passes
     # the cells of the walk to step m - 1 and more, so the union grows by the new ones.
     hits_surface = np.zeros(shape, bool)
-    seen: set = set()
     for m in range(1, MAX_STEPS + 1):
-        o = landing[m - 1]
-        into = _shifted(clear, o, True) & clear & (steps == 0)
-        in_grid = _shifted(ones, o, False)
+        into = _shifted(clear, landing[m - 1], True) & clear & (steps == 0)
         steps[into] = m
-        succ[into & in_grid] = flat[into & in_grid] + int(o @ strides)
-        for v in passed[m - 1]:
-            if tuple(v) not in seen:
-                seen.add(tuple(v))
-                hits_surface |= _shifted(surface, v, False)
+        leaves |= into & ~_shifted(ones, landing[m - 1], False)
+        for v in passed[reached == m]:
+            _or_shifted(hits_surface, surface, v)
         cast |= into & hits_surface
+    # A cell's successor is its landing cell: its index plus the step's flat offset.
+    # int32 indices (grids have at most 2**24 cells).
+    offset = np.r_[0, landing @ strides].astype(np.int32)
+    succ = np.arange(clear.size, dtype=np.int32).reshape(shape) + offset[np.maximum(steps, 0)]
+    succ[(steps <= 0) | leaves] = -1
     # No clear cell within reach (a ray running along the surface): a full ray.
     stuck = clear & (steps == 0)
     steps[stuck], cast[stuck] = -1, True
     return steps, succ, cast
+
+
+def _slab(shape: tuple, axis: int, i: int) -> np.ndarray:
+    """Flat indices of the cells whose coordinate along ``axis`` is ``i``."""
+    strides = (shape[1] * shape[2], shape[2], 1)
+    a, b = [k for k in range(3) if k != axis]
+    return (i * strides[axis] + np.arange(shape[a])[:, None] * strides[a]
+            + np.arange(shape[b])[None, :] * strides[b]).reshape(-1)
 
 
 def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
@@ -288,9 +312,8 @@ def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
     known = (clear & (steps != 0)).reshape(-1) & (cast_count.reshape(-1) >= 0)
     nxt = succ.reshape(-1)
     axis = int(np.argmax(np.abs(direction)))
-    cells = np.moveaxis(np.arange(value.size).reshape(shape), axis, 0)
     for i in (range(shape[axis] - 1, -1, -1) if direction[axis] > 0 else range(shape[axis])):
-        slab = cells[i].reshape(-1)
+        slab = _slab(shape, axis, i)
         slab = slab[nxt[slab] >= 0]
         to = nxt[slab]
         value[slab] = np.minimum(value[slab] + value[to], 127)
@@ -340,7 +363,7 @@ def solid_cells(coords: np.ndarray, directions: np.ndarray, cast, cells: int | N
     start = 0
     for k, (plan, r) in enumerate(zip(plans, rows)):
         clear, steps, succ, _ = plan
-        cast_count = np.zeros(clear.size, np.int64)
+        cast_count = np.zeros(clear.size, np.int8)  # at most SEGMENT_HITS, or -1
         part = got[start:start + r.size]
         start += r.size
         cast_count[r] = np.where(part >= SEGMENT_HITS, -1, part)
