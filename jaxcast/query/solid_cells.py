@@ -57,6 +57,12 @@ OFFSET = 0.381966
 # Margin around each cell, in cells, within which a triangle marks it: far above the
 # rounding of points and coordinates, so a point near a cell's side is in either.
 MARGIN = 0.05
+# (Triangle, cell) pairs the surface-cell test takes at once, and swept points the
+# shadow takes at once: chunks of a few MB, whose memory is reused from chunk to chunk
+# (larger temporaries come fresh from the system each time, and zeroing their pages
+# took most of the surface cells' time).
+PAIR_CHUNK = 1 << 16
+SWEEP_CHUNK = 1 << 18
 
 
 class SolidCells(NamedTuple):
@@ -127,8 +133,8 @@ def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndar
     per_tri = np.prod(span, axis=1)
     total = np.cumsum(per_tri)
     start = 0
-    while start < len(tri):  # chunks of about 4M (triangle, cell) pairs
-        stop = max(int(np.searchsorted(total, total[start] - per_tri[start] + (1 << 22), "right")), start + 1)
+    while start < len(tri):  # chunks of about PAIR_CHUNK (triangle, cell) pairs
+        stop = max(int(np.searchsorted(total, total[start] - per_tri[start] + PAIR_CHUNK, "right")), start + 1)
         rows = np.arange(start, stop)
         start = stop
         rep = np.repeat(rows, per_tri[rows])
@@ -142,16 +148,18 @@ def _surface_cells(tri: np.ndarray, origin: np.ndarray, h: float, shape: np.ndar
         # The separating axes edge x cell axis (the box's axes and the plane's are
         # tested above): what is left meets the grown cell.
         corners = tri[rep] - centre[:, None, :]  # (P, 3, 3) relative to the cell's centre
+        # By component (corner v, axis i): (P,) arrays, no (P, 3, 3) temporaries.
+        c = [[np.ascontiguousarray(corners[:, v, i]) for i in range(3)] for v in range(3)]
         meets = np.ones(rep.size, bool)
         for e in range(3):
-            edge = corners[:, (e + 1) % 3] - corners[:, e]
+            edge = [c[(e + 1) % 3][i] - c[e][i] for i in range(3)]
             for k in range(3):
-                axis = np.zeros_like(edge)  # edge x unit vector k
-                axis[:, (k + 1) % 3] = edge[:, (k + 2) % 3]
-                axis[:, (k + 2) % 3] = -edge[:, (k + 1) % 3]
-                p = np.einsum("pvi,pi->pv", corners, axis)
-                r = (h / 2 + margin) * np.abs(axis).sum(axis=1)
-                meets &= (p.min(axis=1) <= r) & (p.max(axis=1) >= -r)
+                # The axis edge x unit vector k: edge[j] at i, -edge[i] at j, 0 at k.
+                i, j = (k + 1) % 3, (k + 2) % 3
+                p0, p1, p2 = (c[v][i] * edge[j] + c[v][j] * -edge[i] for v in range(3))
+                r = (h / 2 + margin) * (np.abs(edge[j]) + np.abs(edge[i]))
+                meets &= ((np.minimum(np.minimum(p0, p1), p2) <= r)
+                          & (np.maximum(np.maximum(p0, p1), p2) >= -r))
         flat = np.ravel_multi_index(ijk[meets].T, tuple(shape))
         marked[flat] = True
         pair_cells.append(flat)
@@ -203,8 +211,9 @@ def _shadow(edges: np.ndarray, direction: np.ndarray, origin, h, shape) -> np.nd
     rep = np.repeat(np.arange(len(edges)), steps + 1)
     s = (np.arange(rep.size) - np.repeat(np.cumsum(steps + 1) - (steps + 1), steps + 1)) / steps[rep]
     samples = edges[rep, 0] + s[:, None] * (edges[rep, 1] - edges[rep, 0])
-    for chunk in range(0, len(samples), max(1, (1 << 22) // len(sweep))):
-        pts = samples[chunk:chunk + max(1, (1 << 22) // len(sweep))]
+    per = max(1, SWEEP_CHUNK // len(sweep))
+    for chunk in range(0, len(samples), per):
+        pts = samples[chunk:chunk + per]
         q = (pts[:, None, :] - sweep[None, :, None] * direction).reshape(-1, 3)
         ijk = np.floor((q - origin) / h).astype(np.int64)
         ok = np.all((ijk >= 0) & (ijk < shape), axis=1)
@@ -212,18 +221,21 @@ def _shadow(edges: np.ndarray, direction: np.ndarray, origin, h, shape) -> np.nd
     return _grown(marked)
 
 
-def _shifted(mask: np.ndarray, offset, fill: bool) -> np.ndarray:
-    """``out[c] = mask[c + offset]`` for every cell ``c`` (``fill`` beyond the grid)."""
-    out = np.full(mask.shape, fill, bool)
+def _shifted_into(out: np.ndarray, mask: np.ndarray, offset, fill: bool) -> tuple:
+    """``out[c] = mask[c + offset]`` for every cell ``c`` (``fill`` beyond the grid), in
+    place; returns the region (a tuple of slices) of the cells ``c`` whose ``c +
+    offset`` lies in the grid (empty where none does)."""
     src, dst = [], []
     for o, n in zip(offset, mask.shape):
         o = int(o)
         if abs(o) >= n:
-            return out
+            out.fill(fill)
+            return (slice(0, 0),) * 3
         src.append(slice(max(o, 0), n + min(o, 0)))
         dst.append(slice(max(-o, 0), n - max(o, 0)))
+    out.fill(fill)
     out[tuple(dst)] = mask[tuple(src)]
-    return out
+    return tuple(dst)
 
 
 def _or_shifted(out: np.ndarray, mask: np.ndarray, offset) -> None:
@@ -266,22 +278,40 @@ def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
     steps = np.zeros(shape, np.int8)
     cast = np.zeros(shape, bool)
     leaves = np.zeros(shape, bool)  # the landing cell lies beyond the grid
-    ones = np.ones(shape, bool)
     # Whether the segment to step m passes a surface cell: the walk to step m passes
     # the cells of the walk to step m - 1 and more, so the union grows by the new ones.
     hits_surface = np.zeros(shape, bool)
+    # Grid-sized scratch arrays written in place: a fresh temporary per operation costs
+    # its page faults again on a first call.
+    into, scratch = np.empty(shape, bool), np.empty(shape, bool)
     for m in range(1, MAX_STEPS + 1):
-        into = _shifted(clear, landing[m - 1], True) & clear & (steps == 0)
+        beyond = _shifted_into(into, clear, landing[m - 1], True)
+        into &= clear
+        np.equal(steps, 0, out=scratch)
+        into &= scratch
         steps[into] = m
-        leaves |= into & ~_shifted(ones, landing[m - 1], False)
+        # Cells whose landing cell lies beyond the grid.
+        scratch.fill(True)
+        scratch[beyond] = False
+        scratch &= into
+        leaves |= scratch
         for v in passed[reached == m]:
             _or_shifted(hits_surface, surface, v)
-        cast |= into & hits_surface
+        np.logical_and(into, hits_surface, out=scratch)
+        cast |= scratch
     # A cell's successor is its landing cell: its index plus the step's flat offset.
     # int32 indices (grids have at most 2**24 cells).
-    offset = np.r_[0, landing @ strides].astype(np.int32)
-    succ = np.arange(clear.size, dtype=np.int32).reshape(shape) + offset[np.maximum(steps, 0)]
-    succ[(steps <= 0) | leaves] = -1
+    # Most cells land one step on, so all start there and the few others are moved
+    # (a gather of the offsets by the steps would convert the steps to 64-bit indices).
+    offset = (landing @ strides).astype(np.int32)
+    succ = np.arange(clear.size, dtype=np.int32).reshape(shape)
+    succ += offset[0]
+    for m in range(2, MAX_STEPS + 1):
+        np.equal(steps, m, out=scratch)
+        succ[scratch] += offset[m - 1] - offset[0]
+    np.less_equal(steps, 0, out=scratch)
+    scratch |= leaves
+    succ[scratch] = -1
     # No clear cell within reach (a ray running along the surface): a full ray.
     stuck = clear & (steps == 0)
     steps[stuck], cast[stuck] = -1, True
@@ -308,7 +338,7 @@ def _chain_counts(clear: np.ndarray, steps: np.ndarray, succ: np.ndarray,
     the sums are taken one slab of cells across that axis at a time, from the far end:
     every successor's sum is final before its predecessors read it."""
     shape = clear.shape
-    value = np.maximum(cast_count.reshape(-1), 0).astype(np.int32)
+    value = np.maximum(cast_count.reshape(-1), 0).astype(np.int16)  # sums saturate at 127
     known = (clear & (steps != 0)).reshape(-1) & (cast_count.reshape(-1) >= 0)
     nxt = succ.reshape(-1)
     axis = int(np.argmax(np.abs(direction)))
