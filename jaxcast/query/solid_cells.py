@@ -221,34 +221,38 @@ def _shadow(edges: np.ndarray, direction: np.ndarray, origin, h, shape) -> np.nd
     return _grown(marked)
 
 
+def _overlap(offset, shape) -> tuple | None:
+    """``(src, dst)``: the region (tuples of slices) of cells ``c + offset`` and of the
+    cells ``c`` they are read for, where both lie in a grid of ``shape``; ``None`` where
+    no cell has its ``c + offset`` in the grid."""
+    src, dst = [], []
+    for o, n in zip(offset, shape):
+        o = int(o)
+        if abs(o) >= n:
+            return None
+        src.append(slice(max(o, 0), n + min(o, 0)))
+        dst.append(slice(max(-o, 0), n - max(o, 0)))
+    return tuple(src), tuple(dst)
+
+
 def _shifted_into(out: np.ndarray, mask: np.ndarray, offset, fill: bool) -> tuple:
     """``out[c] = mask[c + offset]`` for every cell ``c`` (``fill`` beyond the grid), in
     place; returns the region (a tuple of slices) of the cells ``c`` whose ``c +
     offset`` lies in the grid (empty where none does)."""
-    src, dst = [], []
-    for o, n in zip(offset, mask.shape):
-        o = int(o)
-        if abs(o) >= n:
-            out.fill(fill)
-            return (slice(0, 0),) * 3
-        src.append(slice(max(o, 0), n + min(o, 0)))
-        dst.append(slice(max(-o, 0), n - max(o, 0)))
     out.fill(fill)
-    out[tuple(dst)] = mask[tuple(src)]
-    return tuple(dst)
+    region = _overlap(offset, mask.shape)
+    if region is None:
+        return (slice(0, 0),) * 3
+    out[region[1]] = mask[region[0]]
+    return region[1]
 
 
 def _or_shifted(out: np.ndarray, mask: np.ndarray, offset) -> None:
     """``out[c] |= mask[c + offset]`` for every cell ``c`` (nothing beyond the grid), in
     place: no grid-sized temporary."""
-    src, dst = [], []
-    for o, n in zip(offset, mask.shape):
-        o = int(o)
-        if abs(o) >= n:
-            return
-        src.append(slice(max(o, 0), n + min(o, 0)))
-        dst.append(slice(max(-o, 0), n - max(o, 0)))
-    out[tuple(dst)] |= mask[tuple(src)]
+    region = _overlap(offset, mask.shape)
+    if region is not None:
+        out[region[1]] |= mask[region[0]]
 
 
 def _walk(direction: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -299,10 +303,10 @@ def _chains(clear: np.ndarray, surface: np.ndarray, direction: np.ndarray):
             _or_shifted(hits_surface, surface, v)
         np.logical_and(into, hits_surface, out=scratch)
         cast |= scratch
-    # A cell's successor is its landing cell: its index plus the step's flat offset.
-    # int32 indices (grids have at most 2**24 cells).
-    # Most cells land one step on, so all start there and the few others are moved
-    # (a gather of the offsets by the steps would convert the steps to 64-bit indices).
+    # A cell's successor is its landing cell: its index plus its step's flat offset, in
+    # int32 (grids have at most 2**24 cells). Most cells land one step on, so all start
+    # there and the others are moved (a gather of the offsets by the steps would
+    # convert the steps to 64-bit indices).
     offset = (landing @ strides).astype(np.int32)
     succ = np.arange(clear.size, dtype=np.int32).reshape(shape)
     succ += offset[0]
