@@ -21,7 +21,7 @@ from .._checks import check_int
 from .driver import DEFAULT_POOL_SIZE, check_query, ray_table, trace
 from ..accel.instances import Instances
 from .proximity import WithNormals, signed_distance_and_geom, signed_distance_of, with_normals
-from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, thread_pool, traversal_view
+from .dispatch import dispatch, is_traced, kept_while_alive, num_threads, side_by_side, traversal_view
 from .._shapes import batch_bucket, pad_rows_with_last
 from .solid_cells import (MAX_STEPS, SEGMENT_HITS, SolidCells, near_surface, segment_plan, solid_cells,
                           table_votes)
@@ -178,14 +178,9 @@ MIN_TABLE_ROWS = 4096
 
 
 def _side_by_side(calls):
-    """The results (NumPy) of zero-argument ``calls``, run on up to :func:`num_threads`
-    threads at once (XLA releases the GIL while a program runs)."""
-    def run(call):
-        return jax.tree_util.tree_map(np.asarray, call())
-
-    if num_threads() < 2 or len(calls) < 2:
-        return [run(c) for c in calls]
-    return list(thread_pool(num_threads()).map(run, calls))
+    """The results (NumPy) of zero-argument ``calls``, run side by side
+    (:func:`~jaxcast.query.dispatch.side_by_side`)."""
+    return [jax.tree_util.tree_map(np.asarray, out) for out in side_by_side(calls)]
 
 
 def _sliced(program, batch, min_rows: int) -> list:

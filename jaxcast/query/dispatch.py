@@ -32,7 +32,7 @@ from .._checks import check_int
 from .._shapes import batch_bucket, joined_rows, pad_rows_with_last, row_range
 from ..accel.base import Accelerator
 
-__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads", "thread_pool", "show_progress",
+__all__ = ["dispatch", "traversal_view", "is_traced", "kept_while_alive", "num_threads", "thread_pool", "side_by_side", "show_progress",
            "MIN_ROWS_PER_THREAD"]
 
 # Fewest rows a thread is given: a slice should fill the lane pool many times over.
@@ -226,28 +226,36 @@ def thread_pool(threads: int) -> ThreadPoolExecutor:
     return pool
 
 
+def side_by_side(calls: list) -> list:
+    """The results of zero-argument ``calls``, in order, run on up to
+    :func:`num_threads` threads at once (XLA releases the GIL while a program runs).
+    Each thread waits for its call's answers: calls left running asynchronously at
+    times run one after the other (benchmarks/README.md, "Threads: waiting for each
+    slice")."""
+    def run(call):
+        return jax.block_until_ready(call())
+
+    threads = min(num_threads(), len(calls))
+    if threads < 2:
+        return [run(c) for c in calls]
+    return list(thread_pool(threads).map(run, calls))
+
+
 def _threaded(impl, accel: Any, batch: Any, pad, threads: int, static: dict) -> Any:
     """``impl`` over ``threads`` equal slices of a concrete batch (the last padded by
     ``pad``), one compiled program run from that many threads at once (XLA releases
     the GIL while a program runs), results joined in row order. Each row's answer does
     not depend on the others: the same triangles and decisions as one call, and the
     same values to within rounding (a program of another batch size may round the last
-    bits differently, as between any two batch sizes).
-
-    Each thread waits for its slice's answers, so the call returns once they are
-    computed: slices left running asynchronously at times run one after the other
-    (benchmarks/README.md, "Threads: waiting for each slice")."""
+    bits differently, as between any two batch sizes). The call returns once the
+    answers are computed (:func:`side_by_side`)."""
     count = jax.tree_util.tree_leaves(batch)[0].shape[0]
     size = batch_bucket(-(-count // threads))
     parts = []
     for start in range(0, count, size):
         part = jax.tree_util.tree_map(lambda x: row_range(x, start, start + size), batch)
         parts.append(pad(part, size) if count - start < size else part)
-
-    def run(part):
-        return jax.block_until_ready(impl(accel, part, **static))
-
-    outs = list(thread_pool(len(parts)).map(run, parts))
+    outs = side_by_side([functools.partial(impl, accel, part, **static) for part in parts])
     return jax.tree_util.tree_map(lambda *x: joined_rows(list(x), count), *outs)
 
 
